@@ -1,0 +1,3 @@
+from softnerf.cli import main
+
+main()
