@@ -1,0 +1,227 @@
+"""Typed configs of the self-model, its renderer and its training, with named presets.
+
+`paper` holds the paper's numbers (Sec. II, III); `fast` is what trains in about half an hour on a 2-core
+CPU; `tiny` is for tests. Every trick of the training is a switch here, and the CLI exposes the ones a
+user changes most (`softnerf train --help`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+
+@dataclass
+class HashGridConfig:
+    n_levels: int = 16
+    features_per_level: int = 8
+    log2_table_size: int = 19
+    base_resolution: int = 32  # R_min = 2^5
+    max_resolution: int = 2048  # R_max = 2^11
+    init_scale: float = 1e-4
+
+
+@dataclass
+class FieldConfig:
+    """Kinematic-aware SDF hash grid (Sec. II-B, Fig. 2c)."""
+
+    hash_grid: HashGridConfig = dataclasses.field(default_factory=HashGridConfig)
+    kinematic_width: int = 128
+    kinematic_depth: int = 4
+    kinematic_features: int = 32  # dimension of F_k(A)
+    sdf_width: int = 128
+    sdf_depth: int = 4
+    geo_features: int = 15  # dimension of h, the SDF decoder's feature for the colour decoder
+    color_width: int = 64
+    color_depth: int = 2
+    include_xyz: bool = True  # the SDF decoder also sees the (normalised) point itself
+    init_radius: float = 0.5  # geometric initialisation: a sphere of this radius in the unit scene box
+    init_variance: float = 0.3  # NeuS: s = exp(10 * variance)
+    init_fit_steps: int = 150  # regression steps that make the initial field exactly that sphere
+
+
+@dataclass
+class TRBSTConfig:
+    """The TRBST baseline (Hu, Lin, Lipson) as PAPER.md describes it."""
+
+    pos_frequencies: int = 10
+    cmd_frequencies: int = 10
+    branch_width: int = 128
+    occupancy_threshold: float = 0.5  # level set of the occupancy used as the TRBST shape
+
+
+@dataclass
+class RenderConfig:
+    n_uniform: int = 64  # Q uniform samples per ray
+    n_importance: int = 64  # Q importance samples (NeuS hierarchical up-sampling)
+    up_sample_steps: int = 4  # fixed-sharpness steps, inv_s = 64 * 2^i as in NeuS
+    perturb: bool = True
+    box_margin: float = 0.05  # fraction of the scene box added on each side for near/far
+
+
+@dataclass
+class TrainConfig:
+    iters: int = 100_000
+    lr: float = 1e-2  # hash grid
+    lr_mlp: float = 1e-3
+    warmup_iters: int = 500
+    lr_final_ratio: float = 0.05  # cosine decay to lr * ratio
+    rays_per_image: int = 256  # 64 error-guided + 192 uniform (Sec. II-C)
+    images_per_iter: int = 1  # the paper: one image's rays per iteration
+    w_color: float = 1.0  # Eq. 9
+    w_eikonal: float = 0.1
+    w_mask: float = 0.1
+    eikonal: Literal["analytic", "finite_difference"] = "analytic"
+    fd_eps: float = 1e-3  # finite-difference step in normalised units
+    color_loss_in_mask_only: bool = False  # real data: the background is not part of the model
+    cos_anneal_iters: int = 5000  # NeuS cos-annealing from 0 to 1
+    # progressive hash levels (coarse to fine, as in Neuralangelo)
+    progressive_levels: bool = True
+    start_levels: int = 4
+    level_every: int = 2000
+    # error-guided adaptive sampling (Sec. II-C)
+    error_guide: bool = True
+    coarse_iters: int = 10_000  # mask-supervised coarse phase before the error maps exist
+    n_error_rays: int = 64  # per image, drawn from the error-map PDF
+    error_downsample: int = 20  # N
+    error_refresh_every: int = 1000  # iterations between refreshes of a share of the error maps
+    error_refresh_images: int = 0  # images refreshed each time, 0 = all
+    error_floor: float = 1e-3  # added to the error map so the PDF covers every pixel
+    # bookkeeping
+    log_every: int = 50
+    checkpoint_every: int = 2000
+    seed: int = 0
+    threads: int = 0  # 0 = all cores
+
+
+@dataclass
+class Config:
+    method: Literal["softnerf", "trbst"] = "softnerf"
+    preset: str = "paper"
+    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
+    trbst: TRBSTConfig = dataclasses.field(default_factory=TRBSTConfig)
+    render: RenderConfig = dataclasses.field(default_factory=RenderConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "config") -> Config:
+        return _from_dict(cls, data, source)
+
+    def save(self, path: Path) -> None:
+        from softnerf.utils import atomic_write_text
+
+        atomic_write_text(Path(path), json.dumps(self.to_dict(), indent=2))
+
+    @classmethod
+    def load(cls, path: Path) -> Config:
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{path}: not valid JSON ({exc})") from exc
+        return cls.from_dict(data, source=str(path))
+
+
+def _from_dict(cls: type, data: dict[str, Any], source: str) -> Any:
+    if not isinstance(data, dict):
+        raise ValueError(f"{source}: expected an object for {cls.__name__}")
+    kwargs = {}
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for key, value in data.items():
+        if key not in fields:
+            raise ValueError(f"{source}: unknown field {key!r} in {cls.__name__}")
+        default = fields[key].default_factory() if fields[key].default_factory is not dataclasses.MISSING else None
+        if dataclasses.is_dataclass(default):
+            kwargs[key] = _from_dict(type(default), value, f"{source}.{key}")
+        else:
+            kwargs[key] = value
+    return cls(**kwargs)
+
+
+def paper() -> Config:
+    """The paper's numbers: 16 levels 2^5..2^11, 8 features, 4x128 MLPs, 64+64 samples, 256 rays of one
+    image per iteration (64 error-guided + 192 uniform), 10k coarse iterations, 100k iterations."""
+    return Config(preset="paper")
+
+
+def fast() -> Config:
+    """Trains in about half an hour on a 2-core CPU (see docs/results)."""
+    cfg = Config(preset="fast")
+    cfg.field.hash_grid = HashGridConfig(
+        n_levels=8, features_per_level=4, log2_table_size=16, base_resolution=16, max_resolution=256
+    )
+    cfg.field.kinematic_width = 64
+    cfg.field.sdf_width = 64
+    cfg.field.sdf_depth = 3
+    cfg.render = RenderConfig(n_uniform=32, n_importance=16, up_sample_steps=2)
+    cfg.train = TrainConfig(
+        iters=3000,
+        lr=1e-2,
+        lr_mlp=2e-3,
+        warmup_iters=100,
+        rays_per_image=64,
+        images_per_iter=8,
+        n_error_rays=16,
+        coarse_iters=1000,
+        error_refresh_every=250,
+        error_refresh_images=512,
+        start_levels=2,
+        level_every=250,
+        cos_anneal_iters=1000,
+        log_every=25,
+        checkpoint_every=500,
+    )
+    return cfg
+
+
+def tiny() -> Config:
+    """Seconds on a CPU: for tests."""
+    cfg = Config(preset="tiny")
+    cfg.field.hash_grid = HashGridConfig(
+        n_levels=4, features_per_level=2, log2_table_size=12, base_resolution=8, max_resolution=64
+    )
+    cfg.field.kinematic_width = 32
+    cfg.field.kinematic_depth = 2
+    cfg.field.kinematic_features = 8
+    cfg.field.sdf_width = 32
+    cfg.field.sdf_depth = 2
+    cfg.field.geo_features = 7
+    cfg.field.color_width = 16
+    cfg.field.init_fit_steps = 40
+    cfg.trbst = TRBSTConfig(pos_frequencies=4, cmd_frequencies=2, branch_width=32)
+    cfg.render = RenderConfig(n_uniform=16, n_importance=8, up_sample_steps=1)
+    cfg.train = TrainConfig(
+        iters=200,
+        lr=1e-2,
+        lr_mlp=3e-3,
+        warmup_iters=10,
+        rays_per_image=64,
+        images_per_iter=2,
+        n_error_rays=16,
+        coarse_iters=100,
+        error_downsample=8,
+        error_refresh_every=50,
+        start_levels=2,
+        level_every=50,
+        cos_anneal_iters=100,
+        log_every=10,
+        checkpoint_every=100,
+    )
+    return cfg
+
+
+PRESETS = {"paper": paper, "fast": fast, "tiny": tiny}
+
+
+def preset(name: str) -> Config:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name]()

@@ -1,0 +1,367 @@
+"""Pinhole cameras (OpenGL / nerfstudio convention), rays, projection and the multi-view rig.
+
+Conventions (DESIGN.md): `c2w` is the camera-to-world matrix with OpenGL camera axes, +X right, +Y up,
++Z back, so the camera looks along its -Z axis. Pixel (col, row) = (u, v) covers [u, u+1) x [v, v+1);
+its centre is (u + 0.5, v + 0.5). Rows grow downwards. Lens distortion is OpenCV's radial-tangential
+model (k1, k2, p1, p2) on the normalised image coordinates (x right, y down), as nerfstudio's
+`OPENCV` camera model.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+_DISTORTION = ("k1", "k2", "p1", "p2")
+
+
+class CameraError(ValueError):
+    """A camera description that cannot be used (bad matrix, intrinsics or dictionary field)."""
+
+
+def _as_pose(c2w: Any, name: str = "c2w") -> np.ndarray:
+    """Check and return a rigid 4x4 camera-to-world matrix (float64, read-only)."""
+    try:
+        m = np.array(c2w, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise CameraError(f"{name}: not a numeric 4x4 matrix ({exc})") from None
+    if m.shape == (3, 4):
+        m = np.vstack([m, [0.0, 0.0, 0.0, 1.0]])
+    if m.shape != (4, 4):
+        raise CameraError(f"{name}: expected a 4x4 matrix, got shape {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise CameraError(f"{name}: contains NaN or inf")
+    if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
+        raise CameraError(f"{name}: last row must be [0, 0, 0, 1], got {m[3].tolist()}")
+    r = m[:3, :3]
+    if not np.allclose(r.T @ r, np.eye(3), atol=1e-4) or np.linalg.det(r) < 0:
+        raise CameraError(f"{name}: the rotation part is not a proper rotation (orthonormal, det +1)")
+    m.setflags(write=False)
+    return m
+
+
+@dataclass(frozen=True, eq=False)
+class Camera:
+    """A pinhole camera with optional OpenCV radial-tangential distortion.
+
+    Attributes:
+        c2w: (4, 4) camera-to-world, OpenGL axes (+X right, +Y up, +Z back; the camera looks along -Z).
+        fx, fy: focal lengths in pixels.
+        cx, cy: principal point in pixels (the image centre is (width / 2, height / 2)).
+        width, height: image size in pixels.
+        k1, k2, p1, p2: OpenCV distortion coefficients (0 = ideal pinhole).
+    """
+
+    c2w: np.ndarray
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    k1: float = 0.0
+    k2: float = 0.0
+    p1: float = 0.0
+    p2: float = 0.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "c2w", _as_pose(self.c2w))
+        for name in ("fx", "fy", "cx", "cy", *_DISTORTION):
+            value = float(getattr(self, name))
+            if not math.isfinite(value):
+                raise CameraError(f"{name}: must be finite, got {value}")
+            object.__setattr__(self, name, value)
+        if self.fx <= 0 or self.fy <= 0:
+            raise CameraError(f"fx, fy: focal lengths must be positive, got {self.fx}, {self.fy}")
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if int(value) != value or int(value) <= 0:
+                raise CameraError(f"{name}: must be a positive integer, got {value}")
+            object.__setattr__(self, name, int(value))
+
+    # ---------------------------------------------------------------- geometry
+    @property
+    def position(self) -> np.ndarray:
+        """Camera centre in world coordinates, (3,)."""
+        return self.c2w[:3, 3].copy()
+
+    @property
+    def forward(self) -> np.ndarray:
+        """Unit viewing direction in world coordinates (the camera's -Z axis), (3,)."""
+        return -self.c2w[:3, 2].copy()
+
+    @property
+    def w2c(self) -> np.ndarray:
+        """World-to-camera matrix (4, 4)."""
+        r, t = self.c2w[:3, :3], self.c2w[:3, 3]
+        m = np.eye(4)
+        m[:3, :3] = r.T
+        m[:3, 3] = -r.T @ t
+        return m
+
+    @property
+    def has_distortion(self) -> bool:
+        return any(getattr(self, k) != 0.0 for k in _DISTORTION)
+
+    def pixel_grid(self) -> np.ndarray:
+        """All pixels as (H*W, 2) int (col, row), row-major."""
+        rows, cols = np.meshgrid(np.arange(self.height), np.arange(self.width), indexing="ij")
+        return np.stack([cols.ravel(), rows.ravel()], axis=1)
+
+    def _distort(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        r2 = x * x + y * y
+        radial = 1.0 + self.k1 * r2 + self.k2 * r2 * r2
+        xd = x * radial + 2.0 * self.p1 * x * y + self.p2 * (r2 + 2.0 * x * x)
+        yd = y * radial + self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * x * y
+        return xd, yd
+
+    def _undistort(
+        self, xd: np.ndarray, yd: np.ndarray, iterations: int = 20
+    ) -> tuple[np.ndarray, np.ndarray]:
+        # Fixed-point inversion of the radial-tangential model (as OpenCV's undistortPoints).
+        x, y = xd.copy(), yd.copy()
+        for _ in range(iterations):
+            r2 = x * x + y * y
+            radial = 1.0 + self.k1 * r2 + self.k2 * r2 * r2
+            dx = 2.0 * self.p1 * x * y + self.p2 * (r2 + 2.0 * x * x)
+            dy = self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * x * y
+            x = (xd - dx) / radial
+            y = (yd - dy) / radial
+        return x, y
+
+    def rays(self, pixels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """World-space rays through pixel centres.
+
+        Args:
+            pixels: (N, 2) integer (col, row) pixel indices, or None for every pixel in row-major order.
+
+        Returns:
+            origins (N, 3) and unit directions (N, 3), float64.
+        """
+        if pixels is None:
+            pixels = self.pixel_grid()
+        pixels = np.asarray(pixels)
+        if pixels.ndim != 2 or pixels.shape[1] != 2:
+            raise ValueError(f"pixels: expected an (N, 2) array of (col, row), got shape {pixels.shape}")
+        u = pixels[:, 0].astype(np.float64) + 0.5
+        v = pixels[:, 1].astype(np.float64) + 0.5
+        # Normalised image coordinates, OpenCV orientation (x right, y down).
+        x = (u - self.cx) / self.fx
+        y = (v - self.cy) / self.fy
+        if self.has_distortion:
+            x, y = self._undistort(x, y)
+        d_cam = np.stack([x, -y, -np.ones_like(x)], axis=1)  # OpenGL camera axes
+        d = d_cam @ self.c2w[:3, :3].T
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        origins = np.broadcast_to(self.c2w[:3, 3], d.shape).copy()
+        return origins, d
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Project world points to continuous pixel coordinates.
+
+        Args:
+            points: (N, 3) world points.
+
+        Returns:
+            uv (N, 2): (col, row) in pixels, pixel (i, j) spanning [i, i+1) x [j, j+1);
+            depth (N,): distance along the viewing axis (positive in front of the camera).
+            Points at or behind the camera plane get uv = NaN.
+        """
+        points = np.asarray(points, dtype=np.float64)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"points: expected an (N, 3) array, got shape {points.shape}")
+        p_cam = (points - self.c2w[:3, 3]) @ self.c2w[:3, :3]
+        depth = -p_cam[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = np.where(depth > 0, p_cam[:, 0] / depth, np.nan)
+            y = np.where(depth > 0, -p_cam[:, 1] / depth, np.nan)
+        if self.has_distortion:
+            x, y = self._distort(x, y)
+        uv = np.stack([self.fx * x + self.cx, self.fy * y + self.cy], axis=1)
+        return uv, depth
+
+    # ---------------------------------------------------------------- serialisation
+    def intrinsics_dict(self) -> dict[str, Any]:
+        """The nerfstudio intrinsic fields (camera_model, fl_x, fl_y, cx, cy, w, h, k1, k2, p1, p2)."""
+        return {
+            "camera_model": "OPENCV",
+            "fl_x": self.fx,
+            "fl_y": self.fy,
+            "cx": self.cx,
+            "cy": self.cy,
+            "w": self.width,
+            "h": self.height,
+            **{k: getattr(self, k) for k in _DISTORTION},
+        }
+
+    def to_dict(self) -> dict[str, Any]:
+        """nerfstudio fields: intrinsics plus `transform_matrix` (camera-to-world, OpenGL)."""
+        return {**self.intrinsics_dict(), "transform_matrix": self.c2w.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], defaults: dict[str, Any] | None = None) -> Camera:
+        """Build a camera from nerfstudio fields; missing intrinsics are taken from `defaults`.
+
+        Raises:
+            CameraError: a field is missing or invalid (the message names it).
+        """
+        merged = {**(defaults or {}), **d}
+        model = merged.get("camera_model", "OPENCV")
+        if model not in ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE"):
+            raise CameraError(f"camera_model: unsupported camera model {model!r} (OPENCV or PINHOLE)")
+        missing = [k for k in ("fl_x", "cx", "cy", "w", "h", "transform_matrix") if k not in merged]
+        if missing:
+            raise CameraError(f"{', '.join(missing)}: missing")
+        values: dict[str, float] = {}
+        for key in ("fl_x", "fl_y", "cx", "cy", "w", "h", *_DISTORTION):
+            if key not in merged:
+                continue
+            try:
+                values[key] = float(merged[key])
+            except (TypeError, ValueError):
+                raise CameraError(f"{key}: not a number ({merged[key]!r})") from None
+            if not math.isfinite(values[key]):
+                raise CameraError(f"{key}: must be finite, got {merged[key]!r}")
+        return cls(
+            c2w=_as_pose(merged["transform_matrix"], "transform_matrix"),
+            fx=values["fl_x"],
+            fy=values.get("fl_y", values["fl_x"]),
+            cx=values["cx"],
+            cy=values["cy"],
+            width=values["w"],
+            height=values["h"],
+            **{k: values.get(k, 0.0) for k in _DISTORTION},
+        )
+
+
+def look_at(
+    eye: Sequence[float] | np.ndarray,
+    target: Sequence[float] | np.ndarray,
+    up: Sequence[float] | np.ndarray = (0.0, 0.0, 1.0),
+) -> np.ndarray:
+    """Camera-to-world matrix (OpenGL axes) of a camera at `eye` looking at `target`.
+
+    The camera's +Y axis is as close to `up` as possible; when the view is parallel to `up`, the world
+    +Y axis (or +X) is used instead.
+    """
+    eye = np.asarray(eye, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
+    back = eye - target
+    norm = np.linalg.norm(back)
+    if norm < 1e-12:
+        raise ValueError("look_at: eye and target coincide")
+    back /= norm
+    for candidate in (np.asarray(up, dtype=np.float64), np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0])):
+        right = np.cross(candidate, back)
+        if np.linalg.norm(right) > 1e-6 * max(1.0, np.linalg.norm(candidate)):
+            break
+    right /= np.linalg.norm(right)
+    cam_up = np.cross(back, right)
+    c2w = np.eye(4)
+    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, cam_up, back, eye
+    return c2w
+
+
+def ring_layout(n_views: int, elevations_deg: Sequence[float]) -> list[tuple[float, float]]:
+    """(elevation, azimuth) in degrees of `n_views` views on rings of a sphere.
+
+    Views are shared among the rings in proportion to each ring's circumference (cos elevation), spread
+    evenly in azimuth on each ring, and every other ring is rotated by half a step so that views of
+    neighbouring rings interleave.
+    """
+    if n_views < 1:
+        raise ValueError(f"n_views: must be >= 1, got {n_views}")
+    elev = sorted(float(e) for e in elevations_deg)
+    if not elev:
+        raise ValueError("elevations: at least one ring is needed")
+    if n_views < len(elev):  # too few views for every ring: keep those closest to the equator
+        elev = sorted(sorted(elev, key=abs)[:n_views])
+    weights = np.array([max(math.cos(math.radians(e)), 0.05) for e in elev])
+    share = weights / weights.sum() * n_views
+    counts = np.maximum(1, np.floor(share).astype(int))
+    while counts.sum() < n_views:  # largest remainders first
+        counts[np.argmax(share - counts)] += 1
+    while counts.sum() > n_views:
+        counts[np.argmax(counts)] -= 1
+    views = []
+    for ring, (e, count) in enumerate(zip(elev, counts)):
+        offset = 0.5 if ring % 2 else 0.0
+        views += [(e, 360.0 * (k + offset) / count) for k in range(count)]
+    return views
+
+
+DEFAULT_ELEVATIONS_DEG: tuple[float, ...] = (-60.0, -30.0, 0.0, 30.0, 60.0)
+
+
+def camera_rig(
+    center: Sequence[float] | np.ndarray,
+    radius: float,
+    n_views: int = 65,
+    width: int = 200,
+    height: int | None = None,
+    fov_deg: float | None = None,
+    box: np.ndarray | None = None,
+    margin: float = 1.05,
+    elevations_deg: Sequence[float] = DEFAULT_ELEVATIONS_DEG,
+    azimuth_offset_deg: float = 0.0,
+) -> list[Camera]:
+    """Views on rings of a sphere around `center`, each looking at it, all with the same intrinsics.
+
+    Args:
+        center: (3,) the point looked at (the workspace centre), metres.
+        radius: distance of every camera from `center`, metres.
+        n_views: number of cameras (65 as the paper).
+        width, height: image size in pixels (height defaults to width).
+        fov_deg: the full horizontal field of view. None: the smallest one for which every corner of
+            `box` lands inside every image (times `margin`).
+        box: (2, 3) [[xmin, ymin, zmin], [xmax, ymax, zmax]], the scene box to fit (needed when
+            fov_deg is None).
+        margin: > 1 leaves a border around the fitted box.
+        elevations_deg: ring elevations (negative = from below).
+        azimuth_offset_deg: rotates the whole rig about the world Z axis.
+    """
+    height = width if height is None else height
+    center = np.asarray(center, dtype=np.float64)
+    if radius <= 0:
+        raise ValueError(f"radius: must be positive, got {radius}")
+    poses = []
+    for elev, azim in ring_layout(n_views, elevations_deg):
+        e, a = math.radians(elev), math.radians(azim + azimuth_offset_deg)
+        eye = center + radius * np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)])
+        poses.append(look_at(eye, center, up=(0.0, 0.0, 1.0)))
+    aspect = width / height
+    if fov_deg is not None:
+        tan_x = math.tan(math.radians(fov_deg) / 2.0)
+    else:
+        if box is None:
+            raise ValueError("camera_rig: give fov_deg or the scene box to fit")
+        corners = _box_corners(np.asarray(box, dtype=np.float64))
+        tan_x = 0.0
+        for c2w in poses:
+            p = (corners - c2w[:3, 3]) @ c2w[:3, :3]
+            depth = -p[:, 2]
+            if np.any(depth <= 1e-6):
+                raise ValueError(f"radius: {radius} m puts cameras inside the scene box; use a larger radius")
+            tan_x = max(
+                tan_x, float(np.max(np.abs(p[:, 0]) / depth)), float(np.max(np.abs(p[:, 1]) / depth)) * aspect
+            )
+        tan_x *= margin
+    fx = (width / 2.0) / tan_x
+    return [Camera(c2w, fx, fx, width / 2.0, height / 2.0, width, height) for c2w in poses]
+
+
+def _box_corners(box: np.ndarray) -> np.ndarray:
+    if box.shape != (2, 3) or np.any(box[1] < box[0]):
+        raise ValueError(f"box: expected [[xmin, ymin, zmin], [xmax, ymax, zmax]], got {box.tolist()}")
+    idx = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+    return box[idx, [0, 1, 2]]
+
+
+def rig_radius_for_box(box: np.ndarray, factor: float = 1.6) -> float:
+    """A camera distance for a box: `factor` times the radius of the box's bounding sphere."""
+    box = np.asarray(box, dtype=np.float64)
+    return factor * 0.5 * float(np.linalg.norm(box[1] - box[0]))

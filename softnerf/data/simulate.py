@@ -1,0 +1,341 @@
+"""Simulated datasets: cable lengths -> trunk shapes (softnerf.robot) -> multi-view renders on disk.
+
+The paper's simulation (Sec. III-A): 123 driving signals x 65 views at 1300 x 1300, 21 signals held out
+for testing, masks from the distinct greys of robot and background. Cable lengths are drawn
+quasi-randomly (scrambled Halton) over the whole cable-length range; everything is deterministic
+for a seed.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from PIL import Image, ImageDraw
+from scipy.stats import qmc
+
+from softnerf.data.cameras import Camera, camera_rig, rig_radius_for_box
+from softnerf.data.dataset import DatasetWriter, check_target, encode_depth, encode_mask, view_name, write_png
+from softnerf.data.raycast import RayCaster, make_backdrop, robot_surface
+
+
+@dataclass(frozen=True)
+class SimulatePreset:
+    """Sizes of a simulated dataset.
+
+    Attributes:
+        configs: number of configurations (cable-length sets), test ones included.
+        views: images per configuration.
+        resolution: image width = height, pixels.
+        test_configs: configurations held out for testing.
+    """
+
+    configs: int
+    views: int
+    resolution: int
+    test_configs: int
+
+
+PRESETS: dict[str, SimulatePreset] = {
+    "paper": SimulatePreset(configs=123, views=65, resolution=1300, test_configs=21),
+    "default": SimulatePreset(configs=123, views=65, resolution=200, test_configs=21),
+    "tiny": SimulatePreset(configs=6, views=8, resolution=64, test_configs=2),
+}
+
+RIG_DISTANCE_FACTOR = 2.5
+"""Camera distance / radius of the scene box's bounding sphere. Farther cameras give the box (and the
+robot) more pixels once the box is fitted into the image; 2.5 is within 10 % of the orthographic limit."""
+
+
+def sample_cable_lengths(length_range: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
+    """(n, C) cable lengths spread quasi-randomly (scrambled Halton) over [min, max] per cable."""
+    length_range = np.asarray(length_range, dtype=np.float64)
+    unit = qmc.Halton(d=len(length_range), scramble=True, seed=np.random.default_rng([seed, 0])).random(n)
+    return length_range[:, 0] + unit * (length_range[:, 1] - length_range[:, 0])
+
+
+def choose_test_configs(n_configs: int, n_test: int, seed: int = 0) -> np.ndarray:
+    """Sorted ids of the held-out configurations: a seeded random subset of range(n_configs)."""
+    rng = np.random.default_rng([seed, 1])
+    return np.sort(rng.choice(n_configs, size=n_test, replace=False))
+
+
+def dataset_cameras(scene_box: np.ndarray, views: int, resolution: int) -> tuple[list[Camera], float]:
+    """The rig of a simulated dataset: `views` cameras around the scene box, the box fitting every image."""
+    box = np.asarray(scene_box, dtype=np.float64)
+    radius = rig_radius_for_box(box, RIG_DISTANCE_FACTOR)
+    cameras = camera_rig(box.mean(axis=0), radius, n_views=views, width=resolution, box=box)
+    return cameras, radius
+
+
+@dataclass(frozen=True)
+class _RenderJob:
+    root: str
+    config: int
+    vertices: np.ndarray
+    faces: np.ndarray
+    cameras: list[Camera]
+    names: list[str]
+    backdrop: tuple[tuple[float, float, float], float] | None  # (centre, half size)
+    depth: bool
+
+
+_RAY_CACHE: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+_RAY_CACHE_MAX = 4_000_000  # rays kept per process (float32: about 100 MB)
+
+
+def _cached_rays(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """camera.rays(), remembered per process: every configuration is seen by the same cameras."""
+    key = (
+        np.concatenate(
+            [camera.c2w.ravel(), [camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height]]
+        ).tobytes()
+        + np.array([camera.k1, camera.k2, camera.p1, camera.p2]).tobytes()
+    )
+    rays = _RAY_CACHE.get(key)
+    if rays is None:
+        origins, dirs = camera.rays()
+        rays = (origins.astype(np.float32), dirs.astype(np.float32))
+        if sum(len(o) for o, _ in _RAY_CACHE.values()) + len(rays[0]) <= _RAY_CACHE_MAX:
+            _RAY_CACHE[key] = rays
+    return rays
+
+
+def _render_config(job: _RenderJob) -> list[int]:
+    """Render and write every view of one configuration; returns the robot's pixel count per view."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(job.vertices, job.faces, process=False)
+    surfaces = [robot_surface(mesh)]
+    if job.backdrop is not None:
+        surfaces.append(make_backdrop(job.backdrop[0], job.backdrop[1]))
+    caster = RayCaster(surfaces)
+    root = Path(job.root)
+    counts = []
+    for camera, name in zip(job.cameras, job.names):
+        result = caster.render(camera, rays=_cached_rays(camera))
+        write_png(root / "images" / f"{name}.png", result.rgb)
+        write_png(root / "masks" / f"{name}.png", encode_mask(result.mask))
+        if job.depth:
+            write_png(root / "depth" / f"{name}.png", encode_depth(result.depth))
+        counts.append(int(result.mask.sum()))
+    return counts
+
+
+def contact_sheet(
+    tiles: Sequence[Sequence[np.ndarray]],
+    row_labels: Sequence[str],
+    col_labels: Sequence[str],
+    tile: int = 128,
+) -> np.ndarray:
+    """A grid of RGB images (rows x columns), each resized to `tile` pixels, with text labels."""
+    label_h, label_w, pad = 14, 44, 2
+    rows, cols = len(tiles), max(len(r) for r in tiles)
+    sheet = Image.new("RGB", (label_w + cols * (tile + pad), label_h + rows * (tile + pad)), (255, 255, 255))
+    draw = ImageDraw.Draw(sheet)
+    for j, text in enumerate(col_labels):
+        draw.text((label_w + j * (tile + pad) + 2, 1), text, fill=(0, 0, 0))
+    for i, row in enumerate(tiles):
+        y = label_h + i * (tile + pad)
+        draw.text((2, y + tile // 2 - 6), row_labels[i], fill=(0, 0, 0))
+        for j, img in enumerate(row):
+            im = Image.fromarray(img).resize((tile, tile), Image.Resampling.BILINEAR)
+            sheet.paste(im, (label_w + j * (tile + pad), y))
+    return np.asarray(sheet)
+
+
+def _check_sizes(configs: int, views: int, resolution: int, test_configs: int, damage: int) -> None:
+    if configs < 1:
+        raise ValueError(f"configs: must be >= 1, got {configs}")
+    if views < 1:
+        raise ValueError(f"views: must be >= 1, got {views}")
+    if resolution < 8:
+        raise ValueError(f"resolution: must be >= 8 pixels, got {resolution}")
+    if not 0 <= test_configs < configs:
+        raise ValueError(
+            f"test_configs: must be in [0, configs - 1] = [0, {configs - 1}], got {test_configs}"
+        )
+    if damage < 0:
+        raise ValueError(f"damage: the number of removed discs must be >= 0, got {damage}")
+
+
+def simulate_dataset(
+    out: str | os.PathLike[str],
+    preset: str = "default",
+    configs: int | None = None,
+    views: int | None = None,
+    resolution: int | None = None,
+    test_configs: int | None = None,
+    seed: int = 0,
+    damage: int = 0,
+    backdrop: bool = False,
+    overwrite: bool = False,
+    workers: int | None = None,
+    progress: bool = True,
+    depth: bool = False,
+    spec: Any = None,
+) -> Path:
+    """Simulate the trunk under quasi-random cable lengths and write a multi-view dataset.
+
+    Args:
+        out: the dataset folder to create.
+        preset: "paper" (123 configurations x 65 views, 1300 px, 21 test), "default" (the same counts at
+            200 px) or "tiny" (6 x 8 at 64 px, 2 test).
+        configs, views, resolution, test_configs: override the preset's sizes.
+        seed: seeds the cable lengths and the choice of test configurations.
+        damage: remove the last `damage` discs of the trunk (same cameras and scene box).
+        backdrop: render a textured room around the robot (for structure-from-motion); masks still
+            hold the robot only.
+        overwrite: replace an existing dataset at `out`.
+        workers: processes for mechanics and rendering (default: up to 2).
+        progress: show progress bars.
+        depth: also write 16-bit depth PNGs.
+        spec: a robot spec (default `TrunkSpec()`), before damage.
+
+    Returns:
+        the dataset folder.
+    """
+    from softnerf.robot import TrunkSpec, simulate_shapes
+
+    if preset not in PRESETS:
+        raise ValueError(f"preset: unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
+    base = PRESETS[preset]
+    n_configs = base.configs if configs is None else configs
+    n_views = base.views if views is None else views
+    res = base.resolution if resolution is None else resolution
+    n_test = base.test_configs if test_configs is None else test_configs
+    if configs is not None and test_configs is None:
+        n_test = min(n_test, max(0, round(n_configs * base.test_configs / base.configs)), n_configs - 1)
+    _check_sizes(n_configs, n_views, res, n_test, damage)
+    out = Path(out)
+    check_target(out, overwrite)
+    workers = min(2, os.cpu_count() or 1) if workers is None else max(1, workers)
+
+    spec = TrunkSpec() if spec is None else spec
+    if damage:
+        spec = spec.damaged(damage)
+    length_range = np.asarray(spec.cable_length_range, dtype=np.float64)
+    scene_box = np.asarray(spec.workspace_box(), dtype=np.float64)
+    lengths = sample_cable_lengths(length_range, n_configs, seed)
+    test_ids = set(choose_test_configs(n_configs, n_test, seed).tolist())
+    cameras, radius = dataset_cameras(scene_box, n_views, res)
+    names = [[view_name(c, v, n_views) for v in range(n_views)] for c in range(n_configs)]
+
+    shapes = simulate_shapes(spec, lengths, workers=workers, progress=progress)
+    settings = {
+        "preset": preset,
+        "configs": n_configs,
+        "views": n_views,
+        "resolution": res,
+        "test_configs": n_test,
+        "seed": seed,
+        "damage": damage,
+        "backdrop": backdrop,
+        "depth": depth,
+        "sampler": "scrambled Halton over cable_length_range",
+        "rig": {"center": scene_box.mean(axis=0).tolist(), "radius": radius, "views": n_views},
+    }
+    writer = DatasetWriter(
+        out,
+        cable_names=list(spec.cable_names),
+        cable_length_range=length_range,
+        scene_box=scene_box,
+        overwrite=overwrite,
+        meta={"source": "simulation", "simulation": settings},
+    )
+    with writer:
+        if depth:
+            writer.path("depth").mkdir()
+        backdrop_args = (tuple(scene_box.mean(axis=0).tolist()), 2.0 * radius) if backdrop else None
+        jobs = [
+            _RenderJob(
+                str(writer.path("")),
+                c,
+                np.asarray(shape.mesh.vertices),
+                np.asarray(shape.mesh.faces),
+                cameras,
+                names[c],
+                backdrop_args,
+                depth,
+            )
+            for c, shape in enumerate(shapes)
+        ]
+        counts = _run_jobs(jobs, workers, progress)
+        for c, shape in enumerate(shapes):
+            split = "test" if c in test_ids else "train"
+            writer.write_mesh(c, shape.mesh)
+            writer.add_config(
+                c,
+                cable_lengths=lengths[c].tolist(),
+                split=split,
+                achieved_cable_lengths=np.asarray(shape.cable_lengths).tolist(),
+                tensions=np.asarray(shape.tensions).tolist(),
+                centerline=np.asarray(shape.centerline).tolist(),
+                robot_pixels=counts[c],
+            )
+            for v, camera in enumerate(cameras):
+                writer.add_frame(
+                    camera=camera,
+                    cable_lengths=lengths[c],
+                    config=c,
+                    split=split,
+                    view=v,
+                    image=f"images/{names[c][v]}.png",
+                    mask=f"masks/{names[c][v]}.png",
+                    depth=f"depth/{names[c][v]}.png" if depth else None,
+                )
+        writer.write_robot(_robot_record(spec, damage))
+        _write_preview(writer, names, sorted(test_ids))
+    return out
+
+
+def _robot_record(spec: Any, damage: int) -> dict[str, Any]:
+    """robot.json: exactly `spec.to_dict()` (geometry, material, cables, mechanics settings), so that
+    `TrunkSpec.from_dict` reads it back; the damage is in it as `removed_discs`."""
+    return dict(spec.to_dict())
+
+
+def _run_jobs(jobs: list[_RenderJob], workers: int, progress: bool) -> list[list[int]]:
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(jobs), desc="render", unit="config", disable=not progress)
+    results: list[list[int]] = []
+    try:
+        if workers <= 1 or len(jobs) <= 1:
+            for job in jobs:
+                results.append(_render_config(job))
+                bar.update()
+        else:
+            with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
+                for counts in pool.map(_render_config, jobs):
+                    results.append(counts)
+                    bar.update()
+    finally:
+        bar.close()
+    return results
+
+
+def _write_preview(writer: DatasetWriter, names: list[list[str]], test_ids: list[int]) -> None:
+    """preview.png: up to 4 configurations (a test one included) x up to 6 views."""
+    n_configs, n_views = len(names), len(names[0])
+    rows = sorted(set(np.linspace(0, n_configs - 1, min(4, n_configs)).round().astype(int).tolist()))
+    if test_ids and not set(rows) & set(test_ids):
+        rows = sorted(set(rows[:-1]) | {test_ids[0]})
+    cols = sorted(set(np.linspace(0, n_views - 1, min(6, n_views)).round().astype(int).tolist()))
+    tiles = []
+    for c in rows:
+        row = []
+        for v in cols:
+            with Image.open(writer.path(f"images/{names[c][v]}.png")) as im:
+                row.append(np.asarray(im.convert("RGB")))
+        tiles.append(row)
+    labels = [f"c{c:03d}{'*' if c in test_ids else ''}" for c in rows]
+    sheet = contact_sheet(
+        tiles, labels, [f"v{v:02d}" for v in cols], tile=min(160, max(64, len(tiles[0][0])))
+    )
+    write_png(writer.path("preview.png"), sheet)

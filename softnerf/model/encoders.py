@@ -1,0 +1,114 @@
+"""Spatial encoders: the multi-resolution hash grid (Instant-NGP) and the positional encoding (NeRF)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from softnerf.config import HashGridConfig
+
+# Instant-NGP's spatial hash: x * 1 xor y * 2654435761 xor z * 805459861 (mod T)
+_PRIMES = (1, 2654435761, 805459861)
+
+
+class HashGrid(nn.Module):
+    """Multi-resolution hash encoding of points in [0, 1]^3.
+
+    Level l has resolution floor(R_min * b^l), b = exp((ln R_max - ln R_min) / (L - 1)). A level whose
+    (res + 1)^3 corners fit the table is indexed densely (no collisions); finer levels are hashed. The 8
+    corner features are blended trilinearly and the levels concatenated: F_g(x), of size L * F.
+    `set_active_levels(k)` zeroes levels k.. for coarse-to-fine training.
+    """
+
+    def __init__(self, cfg: HashGridConfig):
+        super().__init__()
+        self.cfg = cfg
+        L = cfg.n_levels
+        growth = math.exp((math.log(cfg.max_resolution) - math.log(cfg.base_resolution)) / max(L - 1, 1))
+        table = 2**cfg.log2_table_size
+        resolutions, sizes, dense = [], [], []
+        for level in range(L):
+            res = int(math.floor(cfg.base_resolution * growth**level + 1e-6))
+            n_dense = (res + 1) ** 3
+            resolutions.append(res)
+            dense.append(n_dense <= table)
+            sizes.append(min(n_dense, table))
+        offsets = [0]
+        for s in sizes:
+            offsets.append(offsets[-1] + s)
+        self.register_buffer("resolutions", torch.tensor(resolutions, dtype=torch.float32), persistent=False)
+        self.register_buffer("sizes", torch.tensor(sizes, dtype=torch.int64), persistent=False)
+        self.register_buffer("offsets", torch.tensor(offsets[:-1], dtype=torch.int64), persistent=False)
+        self.register_buffer("dense", torch.tensor(dense, dtype=torch.bool), persistent=False)
+        self.register_buffer("level_mask", torch.ones(L), persistent=True)
+        bits = [[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)]
+        self.register_buffer("corner_bits", torch.tensor(bits, dtype=torch.int64), persistent=False)
+        self.table = nn.Parameter(
+            torch.empty(offsets[-1], cfg.features_per_level).uniform_(-cfg.init_scale, cfg.init_scale)
+        )
+        self.output_dim = L * cfg.features_per_level
+        self.resolution_list = resolutions
+
+    @property
+    def n_levels(self) -> int:
+        return self.cfg.n_levels
+
+    def set_active_levels(self, k: int) -> None:
+        k = max(1, min(k, self.cfg.n_levels))
+        self.level_mask.zero_()
+        self.level_mask[:k] = 1.0
+
+    @property
+    def active_levels(self) -> int:
+        return int(self.level_mask.sum().item())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (N, 3) in [0, 1] -> F_g(x): (N, L * F)."""
+        active = self.active_levels
+        scaled = x[:, None, :].clamp(0.0, 1.0) * self.resolutions[None, :active, None]  # (N, L, 3)
+        base = torch.floor(scaled).detach()
+        frac = scaled - base
+        base = base.long()
+        # keep only the active levels' buffers for the gather
+        res1 = (self.resolutions[:active].long() + 1)[None, :]
+        dense = self.dense[None, :active]
+        sizes = self.sizes[None, :active]
+        offsets = self.offsets[None, :active]
+        bits = self.corner_bits  # (8, 3)
+        corner = base[None] + bits[:, None, None, :]  # (8, N, L, 3)
+        cx, cy, cz = corner.unbind(-1)
+        dense_index = cx + cy * res1 + cz * res1 * res1
+        hashed = (cx * _PRIMES[0]) ^ (cy * _PRIMES[1]) ^ (cz * _PRIMES[2])
+        index = torch.remainder(torch.where(dense, dense_index, hashed), sizes) + offsets
+        # trilinear weights as a product of three factors (not .prod(-1): its backward is slow)
+        f = frac[None]  # (1, N, L, 3)
+        b = bits[:, None, None, :].to(x.dtype)
+        w3 = b * f + (1.0 - b) * (1.0 - f)
+        weight = w3[..., 0] * w3[..., 1] * w3[..., 2]  # (8, N, L)
+        out = (weight[..., None] * self.table[index]).sum(dim=0)  # one gather for all corners
+        out = out * self.level_mask[None, :active, None]
+        if active < self.cfg.n_levels:
+            pad = x.new_zeros(x.shape[0], self.cfg.n_levels - active, self.cfg.features_per_level)
+            out = torch.cat([out, pad], dim=1)
+        return out.reshape(x.shape[0], -1)
+
+
+class PositionalEncoding(nn.Module):
+    """gamma(p) = (p, sin(2^k pi p), cos(2^k pi p)), k = 0..K-1 (NeRF)."""
+
+    def __init__(self, in_dim: int, n_frequencies: int, include_input: bool = True):
+        super().__init__()
+        self.register_buffer(
+            "freqs", (2.0 ** torch.arange(n_frequencies, dtype=torch.float32)) * math.pi, persistent=False
+        )
+        self.include_input = include_input
+        self.output_dim = in_dim * (2 * n_frequencies + int(include_input))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        angles = x[..., None] * self.freqs  # (..., D, K)
+        parts = [torch.sin(angles).flatten(-2), torch.cos(angles).flatten(-2)]
+        if self.include_input:
+            parts.insert(0, x)
+        return torch.cat(parts, dim=-1)

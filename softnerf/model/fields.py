@@ -1,0 +1,175 @@
+"""Fields: the kinematic-aware SDF hash grid of SoftNeRF (Sec. II-B) and the TRBST baseline.
+
+Both work in the normalised scene frame: the scene box mapped to [-1, 1] along its longest side (one
+isotropic scale, so SDF values and gradients keep their meaning). `scene_scale` converts back to metres.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from softnerf.config import FieldConfig, TRBSTConfig
+from softnerf.model.encoders import HashGrid, PositionalEncoding
+
+
+class SceneNormalization(nn.Module):
+    """World points (metres) <-> the unit scene frame; cable lengths -> [-1, 1] over their range."""
+
+    def __init__(self, scene_box: np.ndarray, cable_length_range: np.ndarray):
+        super().__init__()
+        box = torch.as_tensor(np.asarray(scene_box, dtype=np.float32))
+        rng = torch.as_tensor(np.asarray(cable_length_range, dtype=np.float32))
+        if box.shape != (2, 3) or not bool((box[1] > box[0]).all()):
+            raise ValueError(f"scene_box must be [[xmin, ymin, zmin], [xmax, ymax, zmax]], got {box.tolist()}")
+        if rng.ndim != 2 or rng.shape[1] != 2 or not bool((rng[:, 1] > rng[:, 0]).all()):
+            raise ValueError(f"cable_length_range must be (C, 2) with max > min, got {rng.tolist()}")
+        self.register_buffer("scene_box", box)
+        self.register_buffer("center", (box[0] + box[1]) / 2)
+        self.register_buffer("scale", ((box[1] - box[0]) / 2).max())
+        self.register_buffer("cable_length_range", rng)
+
+    @property
+    def num_cables(self) -> int:
+        return int(self.cable_length_range.shape[0])
+
+    def points(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.center) / self.scale
+
+    def cables(self, lengths: torch.Tensor) -> torch.Tensor:
+        lo, hi = self.cable_length_range[:, 0], self.cable_length_range[:, 1]
+        return 2.0 * (lengths - lo) / (hi - lo) - 1.0
+
+    def box_normalized(self) -> torch.Tensor:
+        return (self.scene_box - self.center) / self.scale
+
+
+def _mlp(dims: list[int], activation: type[nn.Module] = nn.ReLU) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(dims) - 1):
+        layers.append(nn.Linear(dims[i], dims[i + 1]))
+        if i < len(dims) - 2:
+            layers.append(activation())
+    return nn.Sequential(*layers)
+
+
+class KinematicSDFField(nn.Module):
+    """SoftNeRF's field. F_k = K_phi(A) (kinematic encoder), (s, h) = D_tau(F_g(x), F_k) (Eq. 4),
+    c = D_gamma(p, v, h) (Eq. 5), and the NeuS sharpness s of Phi_s (Eq. 6)."""
+
+    kind = "softnerf"
+
+    def __init__(self, cfg: FieldConfig, num_cables: int):
+        super().__init__()
+        self.cfg = cfg
+        self.hash_grid = HashGrid(cfg.hash_grid)
+        k_dims = [num_cables] + [cfg.kinematic_width] * (cfg.kinematic_depth - 1) + [cfg.kinematic_features]
+        self.kinematic_encoder = _mlp(k_dims)
+        xyz_dim = 3 if cfg.include_xyz else 0
+        in_dim = xyz_dim + self.hash_grid.output_dim + cfg.kinematic_features
+        s_dims = [in_dim] + [cfg.sdf_width] * (cfg.sdf_depth - 1) + [1 + cfg.geo_features]
+        self.sdf_decoder = _mlp(s_dims, activation=lambda: nn.Softplus(beta=100))
+        c_dims = [3 + 3 + cfg.geo_features] + [cfg.color_width] * (cfg.color_depth - 1) + [3]
+        self.color_decoder = _mlp(c_dims)
+        self.variance = nn.Parameter(torch.tensor(cfg.init_variance))
+        self._geometric_init(xyz_dim)
+
+    def _geometric_init(self, xyz_dim: int) -> None:
+        """SAL / NeuS geometric initialisation: the SDF decoder starts as |x| - r, a closed sphere; the
+        grid and kinematic inputs enter with zero weights and are learned from there."""
+        linears = [m for m in self.sdf_decoder if isinstance(m, nn.Linear)]
+        for i, lin in enumerate(linears):
+            out_dim, in_dim = lin.weight.shape
+            if i == len(linears) - 1:
+                nn.init.normal_(lin.weight, mean=math.sqrt(math.pi) / math.sqrt(in_dim), std=1e-4)
+                nn.init.constant_(lin.bias, -self.cfg.init_radius)
+            else:
+                nn.init.normal_(lin.weight, 0.0, math.sqrt(2.0) / math.sqrt(out_dim))
+                nn.init.zeros_(lin.bias)
+                if i == 0:
+                    if xyz_dim:
+                        lin.weight.data[:, xyz_dim:] = 0.0
+                    else:  # no xyz input: start from a nearly constant positive field inside the box
+                        nn.init.zeros_(lin.weight)
+
+    def fit_initial_sphere(self, steps: int, n_points: int = 2048, seed: int = 0) -> None:
+        """Make the initial field a sphere of radius init_radius for every cable setting, by a short
+        regression on |x| - r (the SAL init alone is only approximate for narrow, shallow decoders)."""
+        if steps <= 0:
+            return
+        gen = torch.Generator().manual_seed(seed)
+        params = list(self.sdf_decoder.parameters()) + list(self.kinematic_encoder.parameters())
+        opt = torch.optim.Adam(params, lr=1e-3)
+        num_cables = self.kinematic_encoder[0].in_features
+        dev = self.variance.device
+        for _ in range(steps):
+            x = (torch.rand(n_points, 3, generator=gen) * 2 - 1).to(dev)
+            a = (torch.rand(n_points // 64, num_cables, generator=gen) * 2 - 1).to(dev)
+            f_k = self.kinematic_features(a).repeat_interleave(64, dim=0)
+            f_g = torch.zeros(n_points, self.hash_grid.output_dim, device=dev)  # the grid starts at ~0
+            parts = [x, f_g, f_k] if self.cfg.include_xyz else [f_g, f_k]
+            sdf = self.sdf_decoder(torch.cat(parts, dim=-1))[:, 0]
+            err = sdf - (x.norm(dim=-1) - self.cfg.init_radius)
+            opt.zero_grad(set_to_none=True)
+            (err**2).mean().backward()
+            opt.step()
+
+    def inv_s(self) -> torch.Tensor:
+        """The sharpness s of Phi_s(x) = sigmoid(s x)."""
+        return torch.exp(self.variance * 10.0).clamp(1e-6, 1e6)
+
+    def kinematic_features(self, cables_normalized: torch.Tensor) -> torch.Tensor:
+        """(B, C) normalised cable lengths -> F_k: (B, K)."""
+        return self.kinematic_encoder(cables_normalized)
+
+    def sdf_and_features(self, x: torch.Tensor, f_k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x: (N, 3) normalised points, f_k: (N, K) -> SDF (N,) in normalised units, h (N, G)."""
+        f_g = self.hash_grid((x + 1.0) * 0.5)
+        parts = [x, f_g, f_k] if self.cfg.include_xyz else [f_g, f_k]
+        out = self.sdf_decoder(torch.cat(parts, dim=-1))
+        return out[:, 0], out[:, 1:]
+
+    def sdf(self, x: torch.Tensor, f_k: torch.Tensor) -> torch.Tensor:
+        return self.sdf_and_features(x, f_k)[0]
+
+    def color(self, x: torch.Tensor, view_dirs: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.color_decoder(torch.cat([x, view_dirs, h], dim=-1)))
+
+
+class TRBSTField(nn.Module):
+    """The TRBST baseline ("Teaching robots to build simulations of themselves"), as PAPER.md describes
+    it: positional encodings of the point and of the commands, a 2-layer ReLU branch (128 wide) each,
+    joined and decoded 256 -> 128 -> 32 -> 2 outputs (occupancy logit o1 and value o0)."""
+
+    kind = "trbst"
+
+    def __init__(self, cfg: TRBSTConfig, num_cables: int):
+        super().__init__()
+        self.cfg = cfg
+        self.pos_encoding = PositionalEncoding(3, cfg.pos_frequencies)
+        self.cmd_encoding = PositionalEncoding(num_cables, cfg.cmd_frequencies)
+        w = cfg.branch_width
+        self.pos_branch = nn.Sequential(
+            nn.Linear(self.pos_encoding.output_dim, w), nn.ReLU(), nn.Linear(w, w), nn.ReLU()
+        )
+        self.cmd_branch = nn.Sequential(
+            nn.Linear(self.cmd_encoding.output_dim, w), nn.ReLU(), nn.Linear(w, w), nn.ReLU()
+        )
+        self.decoder = nn.Sequential(
+            nn.Linear(2 * w, 2 * w), nn.ReLU(), nn.Linear(2 * w, w), nn.ReLU(), nn.Linear(w, 32), nn.ReLU(),
+            nn.Linear(32, 2),
+        )  # fmt: skip
+
+    def kinematic_features(self, cables_normalized: torch.Tensor) -> torch.Tensor:
+        return self.cmd_branch(self.cmd_encoding(cables_normalized))
+
+    def raw(self, x: torch.Tensor, f_k: torch.Tensor) -> torch.Tensor:
+        """(N, 3) normalised points, (N, W) command features -> (N, 2): (o0 value, o1 occupancy logit)."""
+        return self.decoder(torch.cat([self.pos_branch(self.pos_encoding(x)), f_k], dim=-1))
+
+    def occupancy(self, x: torch.Tensor, f_k: torch.Tensor) -> torch.Tensor:
+        """alpha = 1 - exp(-relu(o1)) in [0, 1): the TRBST opacity of a sample, used as its occupancy."""
+        return 1.0 - torch.exp(-torch.relu(self.raw(x, f_k)[:, 1]))

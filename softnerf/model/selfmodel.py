@@ -1,0 +1,203 @@
+"""`SelfModel`: the plug-in. Everything other code needs from a trained self-model.
+
+    model = SelfModel.load("runs/trunk")
+    d = model.sdf(points, cable_lengths)        # (P,) or (B, P), metres, numpy or torch as given
+    mesh = model.mesh(cable_lengths)            # trimesh.Trimesh in metres
+    out = model.render(camera, cable_lengths)   # {"rgb": (H, W, 3), "mask": (H, W), "depth": (H, W)}
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from softnerf.config import Config
+from softnerf.model.network import SelfModelNet
+from softnerf.render.rays import pixel_rays
+from softnerf.utils import atomic_write, resolve_device
+
+FORMAT = "softnerf-model/1"
+
+
+class SelfModel:
+    """A trained SoftNeRF (or TRBST) self-model of a cable-driven robot."""
+
+    def __init__(self, net: SelfModelNet, cable_names: list[str] | None = None, meta: dict | None = None):
+        self.net = net.eval()
+        self.config: Config = net.cfg
+        self.cable_names = list(cable_names or [f"cable{i}" for i in range(net.num_cables)])
+        self.meta = dict(meta or {})
+
+    # -- construction and files -------------------------------------------------------------------
+    @classmethod
+    def create(
+        cls,
+        config: Config,
+        scene_box: np.ndarray,
+        cable_length_range: np.ndarray,
+        cable_names: list[str] | None = None,
+        device: str | torch.device = "auto",
+    ) -> SelfModel:
+        net = SelfModelNet(config, scene_box, cable_length_range).to(resolve_device(device))
+        if config.method == "softnerf":
+            net.field.fit_initial_sphere(config.field.init_fit_steps)
+        return cls(net, cable_names)
+
+    def checkpoint(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT,
+            "config": self.config.to_dict(),
+            "scene_box": self.scene_box.tolist(),
+            "cable_length_range": self.cable_length_range.tolist(),
+            "cable_names": self.cable_names,
+            "meta": self.meta,
+            "state_dict": {k: v.detach().cpu() for k, v in self.net.state_dict().items()},
+        }
+
+    def save(self, path: str | Path) -> None:
+        """Write the model to a .pt file atomically."""
+        atomic_write(Path(path), lambda tmp: torch.save(self.checkpoint(), tmp))
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: dict[str, Any], device: str | torch.device = "auto", source: str = "") -> SelfModel:
+        for key in ("format", "config", "scene_box", "cable_length_range", "state_dict"):
+            if key not in ckpt:
+                raise ValueError(f"{source}: not a SoftNeRF model (field {key!r} missing)")
+        if ckpt["format"] != FORMAT:
+            raise ValueError(f"{source}: field 'format' is {ckpt['format']!r}, expected {FORMAT!r}")
+        config = Config.from_dict(ckpt["config"], source=f"{source}:config")
+        net = SelfModelNet(config, np.asarray(ckpt["scene_box"]), np.asarray(ckpt["cable_length_range"]))
+        net.load_state_dict(ckpt["state_dict"])
+        return cls(net.to(resolve_device(device)), ckpt.get("cable_names"), ckpt.get("meta"))
+
+    @classmethod
+    def load(cls, path: str | Path, device: str | torch.device = "auto") -> SelfModel:
+        """Load from a run folder (its `model.pt`, else its last checkpoint) or a .pt file."""
+        path = Path(path)
+        if path.is_dir():
+            candidates = [path / "model.pt", path / "checkpoints" / "last.pt"]
+            found = next((c for c in candidates if c.exists()), None)
+            if found is None:
+                raise FileNotFoundError(f"{path}: no model.pt or checkpoints/last.pt in this run folder")
+            path = found
+        if not path.exists():
+            raise FileNotFoundError(f"{path}: no such model file")
+        try:
+            ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        except Exception as exc:  # a truncated or foreign file
+            raise ValueError(f"{path}: cannot be read as a SoftNeRF model ({exc})") from exc
+        if "model" in ckpt and "format" not in ckpt:  # a training checkpoint
+            ckpt = ckpt["model"]
+        return cls.from_checkpoint(ckpt, device, source=str(path))
+
+    # -- properties ------------------------------------------------------------------------------
+    @property
+    def device(self) -> torch.device:
+        return next(self.net.parameters()).device
+
+    @property
+    def method(self) -> str:
+        return self.config.method
+
+    @property
+    def num_cables(self) -> int:
+        return self.net.num_cables
+
+    @property
+    def cable_length_range(self) -> np.ndarray:
+        return self.net.norm.cable_length_range.detach().cpu().numpy().astype(np.float64)
+
+    @property
+    def scene_box(self) -> np.ndarray:
+        return self.net.norm.scene_box.detach().cpu().numpy().astype(np.float64)
+
+    # -- queries ---------------------------------------------------------------------------------
+    def _cables(self, cable_lengths: Any) -> tuple[torch.Tensor, bool]:
+        c = torch.as_tensor(cable_lengths, dtype=torch.float32, device=self.device)
+        single = c.ndim == 1
+        c = c[None] if single else c
+        if c.ndim != 2 or c.shape[1] != self.num_cables:
+            raise ValueError(
+                f"cable_lengths: expected ({self.num_cables},) or (B, {self.num_cables}), got {tuple(c.shape)}"
+            )
+        if not bool(torch.isfinite(c).all()):
+            raise ValueError("cable_lengths: contains NaN or inf")
+        return c, single
+
+    def sdf(self, points: Any, cable_lengths: Any, chunk: int = 2**18) -> Any:
+        """Signed distance (metres, negative inside) at `points` (P, 3) for cable lengths (C,) -> (P,)
+        or (B, C) -> (B, P). Numpy in, numpy out; torch in, torch out (differentiable when the inputs
+        require grad, e.g. for gradient-based planning). For TRBST: threshold - occupancy."""
+        as_numpy = not isinstance(points, torch.Tensor) and not isinstance(cable_lengths, torch.Tensor)
+        p = torch.as_tensor(points, dtype=torch.float32, device=self.device)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise ValueError(f"points: expected (P, 3), got {tuple(p.shape)}")
+        c, single = self._cables(cable_lengths)
+        needs_grad = torch.is_grad_enabled() and (p.requires_grad or c.requires_grad)
+        with torch.set_grad_enabled(needs_grad):
+            f_k = self.net.kinematic_features(c)
+            P = p.shape[0]
+            rows = []
+            per_chunk = max(1, chunk // max(P, 1))
+            for b0 in range(0, c.shape[0], per_chunk):
+                fk = f_k[b0 : b0 + per_chunk]
+                if P <= chunk:
+                    rows.append(self.net.sdf(p, fk))
+                else:
+                    rows.append(torch.cat([self.net.sdf(p[i : i + chunk], fk) for i in range(0, P, chunk)], dim=1))
+            out = torch.cat(rows, dim=0)
+        out = out[0] if single else out
+        return out.detach().cpu().numpy() if as_numpy else out
+
+    def mesh(self, cable_lengths: Any, resolution: int = 256, bounds: np.ndarray | None = None):
+        """The predicted surface for one set of cable lengths: marching cubes on the zero level set
+        (TRBST: on its occupancy threshold), in metres. An empty mesh if the model predicts nothing."""
+        from softnerf.eval.extract import extract_mesh
+
+        c, single = self._cables(cable_lengths)
+        if not single and c.shape[0] != 1:
+            raise ValueError("mesh: one set of cable lengths at a time")
+        with torch.no_grad():
+            f_k = self.net.kinematic_features(c)
+
+            def sdf_fn(x: torch.Tensor) -> torch.Tensor:
+                return self.net.sdf(x.to(self.device, torch.float32), f_k)[0]
+
+            return extract_mesh(
+                sdf_fn, self.scene_box if bounds is None else bounds, resolution=resolution, device=self.device
+            )
+
+    def render(
+        self, camera: Any, cable_lengths: Any, chunk: int = 4096, with_rgb: bool = True
+    ) -> dict[str, np.ndarray]:
+        """Render a camera (`softnerf.data.Camera`: c2w OpenGL, fx, fy, cx, cy, width, height) for one
+        set of cable lengths -> {"rgb": (H, W, 3), "mask": (H, W), "depth": (H, W)} in [0, 1] / metres."""
+        c, _ = self._cables(cable_lengths)
+        H, W = int(camera.height), int(camera.width)
+        rows, cols = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+        pixels = torch.stack([cols.reshape(-1), rows.reshape(-1)], dim=-1).to(self.device)
+        out = self.render_pixels(camera, c[0], pixels, chunk=chunk)
+        return {k: v.reshape(H, W, -1).squeeze(-1).cpu().numpy() for k, v in out.items()}
+
+    def render_pixels(
+        self, camera: Any, cable_lengths: torch.Tensor, pixels: torch.Tensor, chunk: int = 4096
+    ) -> dict[str, torch.Tensor]:
+        """Render the given pixels (N, 2) = (column, row), possibly fractional."""
+        dev = self.device
+        c2w = torch.as_tensor(np.asarray(camera.c2w), dtype=torch.float32, device=dev)
+        K = torch.tensor([camera.fx, camera.fy, camera.cx, camera.cy], dtype=torch.float32, device=dev)
+        n = pixels.shape[0]
+        with torch.no_grad():
+            f_k = self.net.kinematic_features(torch.as_tensor(cable_lengths, device=dev).float().reshape(1, -1))
+            outs: dict[str, list[torch.Tensor]] = {"rgb": [], "mask": [], "depth": []}
+            for i in range(0, n, chunk):
+                px = pixels[i : i + chunk].to(dev)
+                o, d = pixel_rays(c2w.expand(px.shape[0], 4, 4), K.expand(px.shape[0], 4), px)
+                r = self.net.render_rays(o, d, f_k.expand(px.shape[0], -1), training=False)
+                outs["rgb"].append(r.rgb)
+                outs["mask"].append(r.mask.clamp(0.0, 1.0))
+                outs["depth"].append(r.depth * self.net.norm.scale)
+        return {k: torch.cat(v, dim=0) for k, v in outs.items()}

@@ -1,0 +1,166 @@
+"""NeuS volume rendering of an SDF field (Sec. II-A, II-D of the paper; Wang et al. 2021).
+
+Read against the paper:
+  ray            r(h) = o + h d, Q uniform + Q importance samples h_i              (Sec. II-A)
+  opacity        alpha_i = max(0, (Phi_s(s_i) - Phi_s(s_{i+1})) / Phi_s(s_i))        (Eq. 6)
+  transmittance  T_i = prod_{j<i} (1 - alpha_j)                                      (Eq. 2)
+  colour         C(r) = sum_i T_i alpha_i c_i                                        (Eq. 1)
+  mask           O(r) = sum_i T_i alpha_i   (accumulated weight, supervised by Eq. 8)
+The SDF at a section's two ends is estimated from its midpoint value and the cosine between the ray and
+the SDF gradient, with NeuS's cos-annealing (`cos_anneal_ratio` goes 0 -> 1 early in training).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from softnerf.config import RenderConfig
+
+# sdf_fn(points (N, 3), ray_index (N,)) -> sdf (N,) ; ray_index selects the ray's kinematic features
+SDFFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+@dataclass
+class RenderOutput:
+    rgb: torch.Tensor  # (R, 3), composited over the background
+    mask: torch.Tensor  # (R,) accumulated weight O(r)
+    depth: torch.Tensor  # (R,) expected ray distance over the surface weights
+    weights: torch.Tensor  # (R, S)
+    gradients: torch.Tensor | None  # (R, S, 3) SDF gradients at the samples (for Eq. 7)
+    inside: torch.Tensor  # (R, S) samples inside the scene box (Eikonal is averaged over these)
+
+
+def transmittance_weights(alpha: torch.Tensor) -> torch.Tensor:
+    """w_i = T_i alpha_i with T_i = prod_{j<i} (1 - alpha_j)  (Eq. 1, 2)."""
+    ones = torch.ones_like(alpha[:, :1])
+    trans = torch.cumprod(torch.cat([ones, 1.0 - alpha + 1e-7], dim=-1), dim=-1)[:, :-1]
+    return alpha * trans
+
+
+def sample_pdf(bins: torch.Tensor, weights: torch.Tensor, n: int, deterministic: bool) -> torch.Tensor:
+    """Inverse-CDF sampling of n distances per ray from piecewise-constant weights on the sections
+    between consecutive `bins` (R, S+1) with `weights` (R, S)."""
+    pdf = (weights + 1e-5) / (weights + 1e-5).sum(dim=-1, keepdim=True)
+    cdf = torch.cat([torch.zeros_like(pdf[:, :1]), torch.cumsum(pdf, dim=-1)], dim=-1)
+    if deterministic:
+        u = torch.linspace(0.5 / n, 1.0 - 0.5 / n, n, device=bins.device).expand(bins.shape[0], n)
+    else:
+        u = torch.rand(bins.shape[0], n, device=bins.device)
+    u = u.contiguous()
+    idx = torch.searchsorted(cdf, u, right=True)
+    lo = (idx - 1).clamp(0, cdf.shape[-1] - 1)
+    hi = idx.clamp(0, cdf.shape[-1] - 1)
+    cdf_lo, cdf_hi = cdf.gather(-1, lo), cdf.gather(-1, hi)
+    bin_lo, bin_hi = bins.gather(-1, lo), bins.gather(-1, hi)
+    denom = torch.where(cdf_hi - cdf_lo < 1e-5, torch.ones_like(cdf_lo), cdf_hi - cdf_lo)
+    return bin_lo + (u - cdf_lo) / denom * (bin_hi - bin_lo)
+
+
+def section_alpha(
+    sdf_prev: torch.Tensor, sdf_next: torch.Tensor, inv_s: torch.Tensor | float
+) -> torch.Tensor:
+    """Eq. 6 on one section: alpha = max(0, (Phi_s(s_i) - Phi_s(s_{i+1})) / Phi_s(s_i))."""
+    cdf_prev = torch.sigmoid(sdf_prev * inv_s)
+    cdf_next = torch.sigmoid(sdf_next * inv_s)
+    return ((cdf_prev - cdf_next + 1e-5) / (cdf_prev + 1e-5)).clamp(0.0, 1.0)
+
+
+@torch.no_grad()
+def up_sample(
+    rays_o: torch.Tensor,
+    rays_d: torch.Tensor,
+    z: torch.Tensor,
+    sdf: torch.Tensor,
+    n: int,
+    inv_s: float,
+    deterministic: bool,
+) -> torch.Tensor:
+    """One NeuS hierarchical step at a fixed sharpness: weights of the current samples' sections from
+    their SDF values, then n new distances drawn from them."""
+    mid_sdf = 0.5 * (sdf[:, :-1] + sdf[:, 1:])
+    dist = z[:, 1:] - z[:, :-1]
+    cos = (sdf[:, 1:] - sdf[:, :-1]) / (dist + 1e-5)
+    # use the gentler of this and the previous section's slope, and only where the ray goes inward
+    prev_cos = torch.cat([torch.zeros_like(cos[:, :1]), cos[:, :-1]], dim=-1)
+    cos = torch.minimum(cos, prev_cos).clamp(-1e3, 0.0)
+    alpha = section_alpha(mid_sdf - cos * dist * 0.5, mid_sdf + cos * dist * 0.5, inv_s)
+    weights = transmittance_weights(alpha)
+    return sample_pdf(z, weights, n, deterministic)
+
+
+def sample_along_rays(
+    sdf_fn: SDFFn,
+    rays_o: torch.Tensor,
+    rays_d: torch.Tensor,
+    near: torch.Tensor,
+    far: torch.Tensor,
+    cfg: RenderConfig,
+    training: bool,
+) -> torch.Tensor:
+    """Q uniform distances in [near, far] (jittered while training) plus Q importance distances from
+    `up_sample_steps` NeuS steps at inv_s = 64 * 2^i. Returns sorted distances (R, 2Q)."""
+    R, n = rays_o.shape[0], cfg.n_uniform
+    t = torch.linspace(0.0, 1.0, n, device=rays_o.device)
+    z = near[:, None] + (far - near)[:, None] * t[None, :]
+    if training and cfg.perturb:
+        step = (far - near)[:, None] / (n - 1)
+        z = z + (torch.rand(R, n, device=rays_o.device) - 0.5) * step
+        z = torch.maximum(torch.minimum(z, far[:, None]), near[:, None])
+    if cfg.n_importance <= 0 or cfg.up_sample_steps <= 0:
+        return z
+    ray_index = torch.arange(R, device=rays_o.device)
+    with torch.no_grad():
+        pts = rays_o[:, None, :] + rays_d[:, None, :] * z[..., None]
+        sdf = sdf_fn(pts.reshape(-1, 3), ray_index.repeat_interleave(z.shape[1])).reshape(R, -1)
+        per_step = cfg.n_importance // cfg.up_sample_steps
+        for i in range(cfg.up_sample_steps):
+            n_new = per_step if i < cfg.up_sample_steps - 1 else cfg.n_importance - per_step * i
+            z_new = up_sample(rays_o, rays_d, z, sdf, n_new, 64.0 * 2**i, deterministic=not training)
+            pts = rays_o[:, None, :] + rays_d[:, None, :] * z_new[..., None]
+            sdf_new = sdf_fn(pts.reshape(-1, 3), ray_index.repeat_interleave(n_new)).reshape(R, -1)
+            z, order = torch.sort(torch.cat([z, z_new], dim=-1), dim=-1)
+            sdf = torch.cat([sdf, sdf_new], dim=-1).gather(-1, order)
+    return z
+
+
+def render_neus(
+    sdf_color_fn: Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]],
+    rays_o: torch.Tensor,
+    rays_d: torch.Tensor,
+    z: torch.Tensor,
+    far: torch.Tensor,
+    inv_s: torch.Tensor,
+    cos_anneal_ratio: float,
+    background: torch.Tensor,
+    inside_box: Callable[[torch.Tensor], torch.Tensor],
+) -> RenderOutput:
+    """Render rays given their sorted sample distances z (R, S).
+
+    `sdf_color_fn(points (N,3), dirs (N,3), ray_index (N,)) -> (sdf (N,), rgb (N,3), gradient (N,3))`."""
+    R, S = z.shape
+    dists = torch.cat([z[:, 1:] - z[:, :-1], (far[:, None] - z[:, -1:]).clamp_min(1e-4)], dim=-1)
+    mid_z = z + 0.5 * dists
+    pts = rays_o[:, None, :] + rays_d[:, None, :] * mid_z[..., None]
+    dirs = rays_d[:, None, :].expand(R, S, 3)
+    ray_index = torch.arange(R, device=z.device).repeat_interleave(S)
+    sdf, rgb, grad = sdf_color_fn(pts.reshape(-1, 3), dirs.reshape(-1, 3), ray_index)
+    sdf, rgb = sdf.reshape(R, S), rgb.reshape(R, S, 3)
+    grad = grad.reshape(R, S, 3)
+
+    # cos-annealing: early on the estimate ignores the sign of the ray-gradient cosine
+    true_cos = (dirs * grad).sum(dim=-1)
+    iter_cos = -(
+        torch.relu(-true_cos * 0.5 + 0.5) * (1.0 - cos_anneal_ratio) + torch.relu(-true_cos) * cos_anneal_ratio
+    )
+    sdf_prev = sdf - iter_cos * dists * 0.5  # estimated s_i at the section's start
+    sdf_next = sdf + iter_cos * dists * 0.5  # and s_{i+1} at its end
+    alpha = section_alpha(sdf_prev, sdf_next, inv_s)  # Eq. 6
+    weights = transmittance_weights(alpha)  # Eq. 1, 2
+    mask = weights.sum(dim=-1)
+    color = (weights[..., None] * rgb).sum(dim=1) + (1.0 - mask)[:, None] * background
+    depth = (weights * mid_z).sum(dim=-1) / mask.clamp_min(1e-6)
+    inside = inside_box(pts.reshape(-1, 3)).reshape(R, S)
+    return RenderOutput(rgb=color, mask=mask, depth=depth, weights=weights, gradients=grad, inside=inside)

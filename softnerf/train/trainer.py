@@ -1,0 +1,412 @@
+"""Training a self-model from a dataset's images and masks. The whole step is `Trainer.step`.
+
+Schedule (all in `TrainConfig`):
+- iterations < coarse_iters: pixels drawn uniformly (the coarse phase of Sec. II-C);
+- at coarse_iters: the error map of every training image is rendered (error_downsample = N);
+- afterwards: every `error_refresh_every` iterations the `error_refresh_images` maps refreshed longest
+  ago are rendered again (0 = all of them), and each image's rays are `n_error_rays` drawn from its
+  error-map PDF plus `rays_per_image - n_error_rays` drawn uniformly (64 + 192 in the paper);
+- hash levels switched on coarse to fine: start_levels, one more every level_every iterations;
+- Adam, linear warm-up then cosine decay of the learning rates; NeuS cos-annealing over cos_anneal_iters.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from softnerf.config import Config
+from softnerf.model.selfmodel import SelfModel
+from softnerf.render.neus import sample_along_rays, section_alpha, transmittance_weights
+from softnerf.render.rays import box_near_far, pixel_rays
+from softnerf.train.losses import color_loss, eikonal_loss, mask_loss, psnr
+from softnerf.train.samplers import ErrorGuidedPixelSampler, UniformPixelSampler
+from softnerf.utils import atomic_write, atomic_write_text, resolve_device, setup_cpu
+
+LOG_FIELDS = ["iter", "seconds", "loss", "color", "eikonal", "mask", "psnr", "mask_error", "inv_s", "levels", "lr"]
+
+
+class TrainImages:
+    """The training split held in host memory as uint8 (never copied whole onto the device)."""
+
+    def __init__(self, dataset: Any, split: str = "train", frames: list | None = None):
+        frames = list(frames if frames is not None else dataset.split(split))
+        if not frames:
+            raise ValueError(f"{dataset.root}: the dataset has no frames in split {split!r}")
+        sizes = {(f.camera.width, f.camera.height) for f in frames}
+        if len(sizes) != 1:
+            raise ValueError(f"{dataset.root}: training needs one image size, found {sorted(sizes)}")
+        missing = [f.image_path for f in frames if f.mask_path is None]
+        if missing:
+            raise ValueError(f"{missing[0]}: frame has no mask_path; SoftNeRF trains from masks")
+        self.frames = frames
+        self.width, self.height = sizes.pop()
+        with ThreadPoolExecutor(max_workers=4) as pool:
+            self.rgb = torch.from_numpy(np.stack(list(pool.map(dataset.load_image, frames))))
+            self.mask = torch.from_numpy(np.stack(list(pool.map(dataset.load_mask, frames)))).to(torch.uint8)
+        self.c2w = torch.tensor(np.stack([f.camera.c2w for f in frames]), dtype=torch.float32)
+        self.intrinsics = torch.tensor(
+            [[f.camera.fx, f.camera.fy, f.camera.cx, f.camera.cy] for f in frames], dtype=torch.float32
+        )
+        self.cable_lengths = torch.tensor(np.stack([f.cable_lengths for f in frames]), dtype=torch.float32)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+
+@dataclass
+class StepStats:
+    loss: float
+    color: float
+    eikonal: float
+    mask: float
+    psnr: float
+    mask_error: float
+
+
+class Trainer:
+    def __init__(
+        self,
+        config: Config,
+        dataset: Any,
+        out: Path | None = None,
+        device: str = "auto",
+        model: SelfModel | None = None,
+        progress: bool = True,
+    ):
+        setup_cpu(config.train.threads)
+        self.cfg = config
+        self.tcfg = config.train
+        self.device = resolve_device(device)
+        self.out = Path(out) if out is not None else None
+        self.progress = progress
+        self.data = TrainImages(dataset)
+        if model is None:
+            torch.manual_seed(self.tcfg.seed)
+            model = SelfModel.create(
+                config, dataset.scene_box, dataset.cable_length_range, dataset.cable_names, self.device
+            )
+        elif model.num_cables != dataset.num_cables:
+            raise ValueError(
+                f"{dataset.root}: the dataset has {dataset.num_cables} cables, the model {model.num_cables}"
+            )
+        self.model = model
+        self.net = model.net.to(self.device)
+        self.generator = torch.Generator().manual_seed(self.tcfg.seed)
+        self.uniform = UniformPixelSampler(self.data.height, self.data.width)
+        self.error_sampler = ErrorGuidedPixelSampler(
+            len(self.data), self.data.height, self.data.width, self.tcfg.error_downsample, self.tcfg.error_floor
+        )
+        grid_params = [p for n, p in self.net.named_parameters() if "hash_grid" in n]
+        other = [p for n, p in self.net.named_parameters() if "hash_grid" not in n]
+        groups = [{"params": other, "lr": self.tcfg.lr_mlp, "base_lr": self.tcfg.lr_mlp}]
+        if grid_params:
+            groups.append({"params": grid_params, "lr": self.tcfg.lr, "base_lr": self.tcfg.lr, "eps": 1e-15})
+        self.optimizer = torch.optim.Adam(groups, betas=(0.9, 0.99))
+        self.iteration = 0
+        self.elapsed = 0.0
+        self.callbacks: list[Any] = []  # f(trainer) called every log_every iterations
+
+    # -- schedules -------------------------------------------------------------------------------
+    def lr_factor(self, it: int) -> float:
+        t = self.tcfg
+        if it < t.warmup_iters:
+            return (it + 1) / t.warmup_iters
+        progress = min(1.0, (it - t.warmup_iters) / max(1, t.iters - t.warmup_iters))
+        return t.lr_final_ratio + (1 - t.lr_final_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+    def active_levels(self, it: int) -> int:
+        grid = getattr(self.net.field, "hash_grid", None)
+        if grid is None:
+            return 0
+        if not self.tcfg.progressive_levels:
+            return grid.n_levels
+        return min(grid.n_levels, self.tcfg.start_levels + it // max(1, self.tcfg.level_every))
+
+    def use_error_guide(self, it: int) -> bool:
+        return self.tcfg.error_guide and it >= self.tcfg.coarse_iters and self.error_sampler.ready
+
+    # -- the training step -----------------------------------------------------------------------
+    def sample_batch(self, it: int) -> dict[str, torch.Tensor]:
+        t = self.tcfg
+        image_ids = torch.randint(0, len(self.data), (t.images_per_iter,), generator=self.generator)
+        if self.use_error_guide(it):
+            guided = self.error_sampler.sample(image_ids, t.n_error_rays, self.generator)
+            uniform = self.uniform.sample(image_ids, t.rays_per_image - t.n_error_rays, self.generator)
+            idx = torch.cat([guided, uniform], dim=0)
+        else:
+            idx = self.uniform.sample(image_ids, t.rays_per_image, self.generator)
+        img, col, row = idx.unbind(-1)
+        rays_o, rays_d = pixel_rays(self.data.c2w[img], self.data.intrinsics[img], torch.stack([col, row], -1))
+        dev = self.device
+        return {
+            "rays_o": rays_o.to(dev),
+            "rays_d": rays_d.to(dev),
+            "rgb": (self.data.rgb[img, row, col].float() / 255.0).to(dev),
+            "mask": self.data.mask[img, row, col].float().to(dev),
+            "cables": self.data.cable_lengths[img].to(dev),
+        }
+
+    def step(self) -> StepStats:
+        it, t = self.iteration, self.tcfg
+        self.net.train()
+        for group in self.optimizer.param_groups:
+            group["lr"] = group["base_lr"] * self.lr_factor(it)
+        grid = getattr(self.net.field, "hash_grid", None)
+        if grid is not None:
+            grid.set_active_levels(self.active_levels(it))
+
+        batch = self.sample_batch(it)
+        f_k = self.net.kinematic_features(batch["cables"])  # F_k(A), one per ray
+        out = self.net.render_rays(
+            batch["rays_o"], batch["rays_d"], f_k, training=True,
+            cos_anneal_ratio=min(1.0, it / max(1, t.cos_anneal_iters)), gradient=t.eikonal, fd_eps=t.fd_eps,
+        )  # fmt: skip
+        if self.net.method == "trbst":  # TRBST: silhouette MSE only
+            l_mask = ((out.mask - batch["mask"]) ** 2).mean()
+            l_color = l_eik = torch.zeros((), device=self.device)
+            loss = l_mask
+        else:
+            weight = batch["mask"] if t.color_loss_in_mask_only else None
+            l_color = color_loss(out.rgb, batch["rgb"], weight)  # Eq. 3
+            l_eik = eikonal_loss(out.gradients, out.inside)  # Eq. 7
+            l_mask = mask_loss(out.mask, batch["mask"])  # Eq. 8
+            loss = t.w_color * l_color + t.w_eikonal * l_eik + t.w_mask * l_mask  # Eq. 9
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.iteration += 1
+        with torch.no_grad():
+            return StepStats(
+                loss=float(loss), color=float(l_color), eikonal=float(l_eik), mask=float(l_mask),
+                psnr=psnr(out.rgb.clamp(0, 1), batch["rgb"]),
+                mask_error=float((out.mask.clamp(0, 1) - batch["mask"]).abs().mean()),
+            )  # fmt: skip
+
+    # -- error maps (Sec. II-C) ------------------------------------------------------------------
+    @torch.no_grad()
+    def render_masks_down(self, image_ids: torch.Tensor, chunk: int = 8192) -> torch.Tensor:
+        """The model's masks of the given images at 1/N resolution, (len, h * w). Rendered from the SDF
+        at the samples' section ends with Eq. 6 directly (no gradients needed)."""
+        self.net.eval()
+        pix = self.error_sampler.block_pixels()
+        n_pix = pix.shape[0]
+        out = []
+        for i in image_ids.tolist():
+            c2w = self.data.c2w[i].expand(n_pix, 4, 4)
+            K = self.data.intrinsics[i].expand(n_pix, 4)
+            o, d = pixel_rays(c2w, K, pix)
+            f_k = self.net.kinematic_features(self.data.cable_lengths[i : i + 1].to(self.device))
+            out.append(self.mask_from_rays(o.to(self.device), d.to(self.device), f_k))
+        return torch.stack(out).cpu()
+
+    @torch.no_grad()
+    def mask_from_rays(self, rays_o: torch.Tensor, rays_d: torch.Tensor, f_k: torch.Tensor) -> torch.Tensor:
+        net = self.net
+        if net.method == "trbst":
+            return net.render_rays(rays_o, rays_d, f_k.expand(rays_o.shape[0], -1), training=False).mask.clamp(0, 1)
+        o = net.norm.points(rays_o)
+        box = net.norm.box_normalized()
+        margin = (box[1] - box[0]) * self.cfg.render.box_margin
+        near, far, _ = box_near_far(o, rays_d, torch.stack([box[0] - margin, box[1] + margin]))
+        fk = f_k.expand(o.shape[0], -1)
+
+        def sdf_fn(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+            return net.field.sdf(x, fk[idx])
+
+        z = sample_along_rays(sdf_fn, o, rays_d, near, far, self.cfg.render, training=False)
+        pts = o[:, None, :] + rays_d[:, None, :] * z[..., None]
+        R, S = z.shape
+        sdf = sdf_fn(pts.reshape(-1, 3), torch.arange(R, device=o.device).repeat_interleave(S)).reshape(R, S)
+        alpha = section_alpha(sdf[:, :-1], sdf[:, 1:], net.field.inv_s())
+        return transmittance_weights(alpha).sum(dim=-1)
+
+    def refresh_error_maps(self, image_ids: torch.Tensor, batch: int = 64) -> None:
+        for b0 in range(0, image_ids.shape[0], batch):
+            ids = image_ids[b0 : b0 + batch]
+            rendered = self.render_masks_down(ids)
+            for j, i in enumerate(ids.tolist()):
+                mask_down = self.error_sampler.downsample_mask(self.data.mask[i])
+                self.error_sampler.update(i, rendered[j], mask_down, self.iteration)
+
+    def maybe_refresh_error_maps(self) -> None:
+        t, it = self.tcfg, self.iteration
+        if not t.error_guide or it < t.coarse_iters:
+            return
+        if it == t.coarse_iters or not self.error_sampler.ready:
+            self.refresh_error_maps(torch.arange(len(self.data)))
+        elif (it - t.coarse_iters) % t.error_refresh_every == 0:
+            k = len(self.data) if t.error_refresh_images <= 0 else min(len(self.data), t.error_refresh_images)
+            self.refresh_error_maps(self.error_sampler.stalest(k))
+
+    # -- checkpoints -----------------------------------------------------------------------------
+    def state(self) -> dict[str, Any]:
+        return {
+            "model": self.model.checkpoint(),
+            "optimizer": self.optimizer.state_dict(),
+            "iteration": self.iteration,
+            "elapsed": self.elapsed,
+            "generator": self.generator.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "error_sampler": self.error_sampler.state_dict(),
+        }
+
+    def save_checkpoint(self) -> None:
+        if self.out is None:
+            return
+        state = self.state()
+        atomic_write(self.out / "checkpoints" / "last.pt", lambda tmp: torch.save(state, tmp))
+
+    def load_checkpoint(self, path: Path) -> None:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        self.net.load_state_dict(state["model"]["state_dict"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.iteration = int(state["iteration"])
+        self.elapsed = float(state.get("elapsed", 0.0))
+        self.generator.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        self.error_sampler.load_state_dict(state["error_sampler"])
+
+    # -- the loop --------------------------------------------------------------------------------
+    def train(self, iters: int | None = None) -> SelfModel:
+        from tqdm import tqdm
+
+        t = self.tcfg
+        total = t.iters if iters is None else iters
+        log_path = self.out / "log.csv" if self.out is not None else None
+        if log_path is not None:
+            self._trim_log(log_path)
+        bar = tqdm(total=total, initial=self.iteration, disable=not self.progress, dynamic_ncols=True)
+        acc: list[StepStats] = []
+        while self.iteration < total:
+            self.maybe_refresh_error_maps()
+            t0 = time.perf_counter()
+            stats = self.step()
+            self.elapsed += time.perf_counter() - t0
+            acc.append(stats)
+            bar.update(1)
+            if self.iteration % t.log_every == 0 or self.iteration == total:
+                row = self._log_row(acc)
+                acc = []
+                bar.set_postfix(loss=f"{row['loss']:.4f}", psnr=f"{row['psnr']:.1f}", mask_err=f"{row['mask_error']:.3f}")
+                if log_path is not None:
+                    self._append_log(log_path, row)
+                for cb in self.callbacks:
+                    cb(self)
+            if self.out is not None and self.iteration % t.checkpoint_every == 0:
+                self.save_checkpoint()
+        bar.close()
+        self.net.eval()
+        if self.out is not None:
+            self.save_checkpoint()
+            self.model.meta.update({"iterations": self.iteration, "train_seconds": self.elapsed})
+            self.model.save(self.out / "model.pt")
+        return self.model
+
+    def _log_row(self, acc: list[StepStats]) -> dict[str, float]:
+        mean = {k: float(np.mean([getattr(s, k) for s in acc])) for k in StepStats.__dataclass_fields__}
+        field = self.net.field
+        return {
+            "iter": self.iteration,
+            "seconds": round(self.elapsed, 3),
+            **{k: round(v, 6) for k, v in mean.items()},
+            "inv_s": round(float(field.inv_s().detach()), 3) if hasattr(field, "inv_s") else 0.0,
+            "levels": self.active_levels(self.iteration - 1),
+            "lr": self.optimizer.param_groups[-1]["lr"],
+        }
+
+    @staticmethod
+    def _append_log(path: Path, row: dict) -> None:
+        new = not path.exists()
+        with path.open("a", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=LOG_FIELDS)
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+
+    def _trim_log(self, path: Path) -> None:
+        """On resume, drop log rows written after the checkpoint we resume from."""
+        if not path.exists():
+            return
+        with path.open() as fh:
+            rows = [r for r in csv.DictReader(fh) if int(r["iter"]) <= self.iteration]
+        text = ",".join(LOG_FIELDS) + "\n" + "".join(",".join(str(r[k]) for k in LOG_FIELDS) + "\n" for r in rows)
+        atomic_write_text(path, text)
+
+
+def train_run(
+    data: Path,
+    out: Path,
+    config: Config,
+    device: str = "auto",
+    resume: bool = False,
+    progress: bool = True,
+) -> SelfModel:
+    """Train into a run folder: RUN/config.json, RUN/log.csv, RUN/checkpoints/last.pt, RUN/model.pt,
+    RUN/summary.json. Refuses to overwrite a run; `resume` continues its last checkpoint."""
+    from softnerf.data import load_dataset
+
+    out = Path(out)
+    dataset = load_dataset(data)
+    ckpt = out / "checkpoints" / "last.pt"
+    cfg_path = out / "config.json"
+    if resume:
+        if not ckpt.exists():
+            raise FileNotFoundError(f"{ckpt}: nothing to resume (no checkpoint in this run folder)")
+        saved = Config.load(cfg_path)
+        if saved.to_dict() != config.to_dict():
+            diff = _config_diff(saved.to_dict(), config.to_dict())
+            raise ValueError(f"{cfg_path}: the run was made with another config ({diff}); resume with the same options")
+    elif out.exists() and any(out.iterdir()):
+        raise FileExistsError(f"{out}: run folder exists and is not empty; use --resume or another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    trainer = Trainer(config, dataset, out=out, device=device, progress=progress)
+    if resume:
+        trainer.load_checkpoint(ckpt)
+    else:
+        config.save(cfg_path)
+        atomic_write_text(out / "dataset.json", json.dumps({"data": str(Path(data).resolve())}, indent=2))
+    model = trainer.train()
+    summary = training_summary(trainer)
+    model.meta["train_error"] = summary
+    model.save(out / "model.pt")
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+    return model
+
+
+def training_summary(trainer: Trainer, max_images: int = 256) -> dict[str, float]:
+    """The model's own mask error on (a seeded subset of) its training images, at 1/N resolution:
+    the reference that damage detection compares new observations against."""
+    n = len(trainer.data)
+    ids = torch.randperm(n, generator=torch.Generator().manual_seed(0))[: min(n, max_images)]
+    rendered = trainer.render_masks_down(ids)
+    errors = []
+    for j, i in enumerate(ids.tolist()):
+        down = trainer.error_sampler.downsample_mask(trainer.data.mask[i]).reshape(-1)
+        errors.append(float(((rendered[j] - down) ** 2).mean()))
+    return {
+        "mask_mse_down": float(np.mean(errors)),
+        "images": len(errors),
+        "iterations": trainer.iteration,
+        "train_seconds": round(trainer.elapsed, 2),
+    }
+
+
+def _config_diff(a: dict, b: dict, prefix: str = "") -> str:
+    for k in a:
+        if isinstance(a[k], dict) and isinstance(b.get(k), dict):
+            d = _config_diff(a[k], b[k], f"{prefix}{k}.")
+            if d:
+                return d
+        elif a[k] != b.get(k):
+            return f"{prefix}{k}: {a[k]!r} in the run, {b.get(k)!r} now"
+    return ""

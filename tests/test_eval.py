@@ -1,0 +1,459 @@
+"""Evaluation: metrics against analytic answers, mesh extraction, evaluate() on a fake model/dataset."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import sys
+import types
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from scipy.integrate import quad
+
+from softnerf.eval import commands
+from softnerf.eval.evaluate import evaluate
+from softnerf.eval.extract import extract_mesh, extract_mesh_occupancy, sample_grid
+from softnerf.eval.metrics import ALL_KEYS, mask_metrics, mean_metrics, mesh_metrics
+
+N = 20_000  # surface samples in these tests (the default, 200k, is slower)
+
+
+def sphere(radius: float, center=(0.0, 0.0, 0.0), subdivisions: int = 4) -> trimesh.Trimesh:
+    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    m.apply_translation(center)
+    return m
+
+
+def hemisphere(radius: float, n_lat: int = 48, n_lon: int = 192) -> trimesh.Trimesh:
+    """The upper half (z >= 0) of a sphere, its rim exactly on the equator."""
+    theta = np.linspace(0, math.pi / 2, n_lat + 1)[1:]
+    phi = np.linspace(0, 2 * math.pi, n_lon, endpoint=False)
+    t, f = np.meshgrid(theta, phi, indexing="ij")
+    ring = np.stack([np.sin(t) * np.cos(f), np.sin(t) * np.sin(f), np.cos(t)], -1).reshape(-1, 3)
+    verts = np.vstack([[0.0, 0.0, 1.0], ring]) * radius
+    j = np.arange(n_lon)
+    faces = [np.stack([np.zeros(n_lon, int), 1 + j, 1 + (j + 1) % n_lon], -1)]
+    for i in range(n_lat - 1):
+        a, b = 1 + i * n_lon + j, 1 + i * n_lon + (j + 1) % n_lon
+        faces += [np.stack([a, a + n_lon, b + n_lon], -1), np.stack([a, b + n_lon, b], -1)]
+    return trimesh.Trimesh(verts, np.vstack(faces), process=False)
+
+
+# ---------------------------------------------------------------- 3D metrics
+
+
+def test_concentric_spheres_accuracy_and_completeness_equal_the_gap():
+    r, d = 0.05, 0.003
+    got = mesh_metrics(sphere(r), sphere(r + d), n_points=N)
+    # NN to a sample of the other sphere: sqrt(d^2 + tangential offset^2), offset ~ half the spacing.
+    assert got["accuracy_cm"] == pytest.approx(100 * d, rel=0.04)
+    assert got["completeness_cm"] == pytest.approx(100 * d, rel=0.04)
+    assert got["chamfer_l1_cm"] == pytest.approx(100 * d, rel=0.04)
+    assert got["completion_ratio_2cm"] == pytest.approx(100.0)
+    assert got["fscore_2mm"] == pytest.approx(0.0, abs=0.5)  # every point is ~3 mm off
+    assert got["fscore_5mm"] == pytest.approx(100.0, abs=0.5)
+
+
+def test_hemisphere_cap_completion_ratio_and_completeness_match_geometry():
+    r, t = 0.2, 0.02
+    gt = sphere(r, subdivisions=5)
+    cap = hemisphere(r)
+    assert cap.area == pytest.approx(2 * math.pi * r**2, rel=0.002)
+    got = mesh_metrics(cap, gt, n_points=50_000)
+    # A gt point at angle phi below the rim is 2 r sin(phi / 2) from it (chord); the band within t
+    # of the rim holds sin(phi0) / 2 of the sphere's area, phi0 = 2 asin(t / 2r).
+    phi0 = 2 * math.asin(t / (2 * r))
+    assert got["completion_ratio_2cm"] == pytest.approx(100 * (0.5 + 0.5 * math.sin(phi0)), abs=1.0)
+    assert 50.0 < got["completion_ratio_2cm"] < 60.0
+    mean_missing, _ = quad(lambda phi: 2 * r * math.sin(phi / 2) * math.cos(phi), 0, math.pi / 2)
+    assert got["completeness_cm"] == pytest.approx(100 * 0.5 * mean_missing, rel=0.05)
+    # Every predicted point lies on the ground truth: Accuracy is only the sampling bias.
+    assert got["accuracy_cm"] < 0.1 * got["completeness_cm"]
+
+
+def test_identical_meshes_give_near_zero_and_full_fscore():
+    m = sphere(0.05)
+    got = mesh_metrics(m, m.copy(), n_points=N)
+    # Only the sampling bias is left: the mean nearest-neighbour distance of a uniform (Poisson)
+    # sample of density n / area is 0.5 sqrt(area / n).
+    bias_cm = 100 * 0.5 * math.sqrt(m.area / N)
+    assert got["accuracy_cm"] == pytest.approx(bias_cm, rel=0.1)
+    assert got["completeness_cm"] == pytest.approx(bias_cm, rel=0.1)
+    assert got["fscore_2mm"] > 99.5 and got["fscore_5mm"] == pytest.approx(100.0)
+    assert got["completion_ratio_2cm"] == pytest.approx(100.0)
+
+
+def test_metrics_are_seeded():
+    a = mesh_metrics(sphere(0.05), sphere(0.052), n_points=5000, seed=3)
+    b = mesh_metrics(sphere(0.05), sphere(0.052), n_points=5000, seed=3)
+    assert a == b
+
+
+@pytest.mark.parametrize(
+    "pred",
+    [
+        None,
+        trimesh.Trimesh(),
+        trimesh.Trimesh(vertices=[[0, 0, 0], [1, 0, 0], [2, 0, 0]], faces=[[0, 1, 2]], process=False),
+    ],
+    ids=["none", "no-faces", "zero-area"],
+)
+def test_empty_or_degenerate_prediction_gives_inf_and_zero_with_a_warning(pred, caplog):
+    with caplog.at_level(logging.WARNING):
+        got = mesh_metrics(pred, sphere(0.05), n_points=N)
+    assert got["accuracy_cm"] == math.inf and got["completeness_cm"] == math.inf
+    assert got["chamfer_l1_cm"] == math.inf
+    assert got["completion_ratio_2cm"] == 0.0 and got["fscore_2mm"] == 0.0 and got["fscore_5mm"] == 0.0
+    assert "empty or degenerate" in caplog.text
+
+
+def test_empty_ground_truth_is_an_error():
+    with pytest.raises(ValueError, match="gt"):
+        mesh_metrics(sphere(0.05), trimesh.Trimesh())
+
+
+# ---------------------------------------------------------------- 2D metrics
+
+
+def test_mask_metrics_known_masks():
+    gt = np.zeros((20, 20), bool)
+    gt[0:10, 0:10] = True  # 100 px
+    shifted = np.zeros((20, 20), bool)
+    shifted[0:10, 5:15] = True  # overlap 50, union 150
+    got = mask_metrics(shifted, gt)
+    assert got["mask_iou"] == pytest.approx(100 / 3)
+    assert got["mask_mse"] == pytest.approx(100 / 400)  # 50 + 50 wrong pixels
+    soft = gt * 0.8  # right side of 0.5 everywhere, off by 0.2 on the robot
+    got = mask_metrics(soft, gt)
+    assert got["mask_iou"] == pytest.approx(100.0)
+    assert got["mask_mse"] == pytest.approx(0.04 * 100 / 400)
+    half = np.full((20, 20), 0.5)  # 0.5 is not > 0.5: predicted empty
+    assert mask_metrics(half, gt)["mask_iou"] == 0.0
+    assert mask_metrics(np.zeros((4, 4)), np.zeros((4, 4), bool)) == {"mask_mse": 0.0, "mask_iou": 100.0}
+
+
+def test_mask_metrics_bad_input():
+    gt = np.zeros((4, 4), bool)
+    with pytest.raises(ValueError, match="shape"):
+        mask_metrics(np.zeros((4, 5)), gt)
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        mask_metrics(np.full((4, 4), 1.5), gt)
+    with pytest.raises(ValueError, match="finite"):
+        mask_metrics(np.full((4, 4), np.nan), gt)
+
+
+def test_mean_metrics_leaves_out_inf_and_nan():
+    per = {
+        "0": {"accuracy_cm": 1.0, "completion_ratio_2cm": 90.0, "mask_mse": 0.1},
+        "1": {"accuracy_cm": math.inf, "completion_ratio_2cm": 0.0, "mask_mse": 0.3},
+        "2": {"accuracy_cm": 3.0, "completion_ratio_2cm": 60.0, "mask_mse": math.nan},
+    }
+    got = mean_metrics(per)
+    assert got["accuracy_cm"] == pytest.approx(2.0)
+    assert got["completion_ratio_2cm"] == pytest.approx(50.0)
+    assert got["mask_mse"] == pytest.approx(0.2)
+    assert mean_metrics({"0": {"a": math.inf}})["a"] == math.inf
+    assert math.isnan(mean_metrics({"0": {"a": math.nan}})["a"])
+
+
+# ---------------------------------------------------------------- mesh extraction
+
+CENTER = torch.tensor([0.011, -0.007, 0.004])
+BOUNDS = np.array([[-0.08, -0.08, -0.08], [0.08, 0.08, 0.08]])
+
+
+def sphere_sdf(radius: float):
+    return lambda p: (p - CENTER.to(p.device)).norm(dim=-1) - radius
+
+
+def capsule_sdf(p: torch.Tensor) -> torch.Tensor:
+    """A bent-free capsule along x from -0.05 to 0.05, radius 0.012."""
+    a = torch.tensor([-0.05, 0.0, 0.0])
+    b = torch.tensor([0.05, 0.0, 0.0])
+    t = ((p - a) @ (b - a) / (b - a).dot(b - a)).clamp(0, 1)
+    return (p - (a + t[:, None] * (b - a))).norm(dim=-1) - 0.012
+
+
+def test_extract_sphere_radius_volume_and_outward_normals():
+    r = 0.05
+    m = extract_mesh(sphere_sdf(r), BOUNDS, resolution=80, coarse_resolution=20)
+    dist = np.linalg.norm(m.vertices - CENTER.numpy(), axis=1)
+    h = 0.16 / 79
+    assert np.abs(dist - r).max() < 0.1 * h
+    assert m.is_watertight
+    assert m.volume == pytest.approx(4 / 3 * math.pi * r**3, rel=0.01)  # positive: normals point out
+    assert m.volume > 0
+
+
+def small_sphere_sdf(p: torch.Tensor) -> torch.Tensor:
+    """Radius 4 mm around the centre of a coarse block (13 coarse points: blocks of 8 cells of
+    0.16 / 96 m): no coarse point is inside, only the distance test can find it."""
+    c = torch.tensor([-0.08 + 8 * 0.16 / 96 * 4.5] * 3)
+    return (p - c).norm(dim=-1) - 0.004
+
+
+@pytest.mark.parametrize(
+    "fn, coarse",
+    [(sphere_sdf(0.05), 25), (capsule_sdf, 25), (small_sphere_sdf, 13)],
+    ids=["sphere", "capsule", "small-sphere"],
+)
+def test_coarse_to_fine_matches_dense(fn, coarse):
+    dense = sample_grid(fn, BOUNDS, resolution=97, coarse_to_fine=False)
+    fine = sample_grid(fn, BOUNDS, resolution=97, coarse_resolution=coarse)
+    assert fine.n_queries < 0.5 * dense.n_queries
+    assert np.array_equal(fine.values[fine.refined], dense.values[fine.refined])
+    assert np.array_equal(np.sign(fine.values), np.sign(dense.values))
+    md = extract_mesh(fn, BOUNDS, resolution=97, coarse_to_fine=False)
+    mf = extract_mesh(fn, BOUNDS, resolution=97, coarse_resolution=coarse)
+    assert len(md.faces) == len(mf.faces) > 0
+    assert np.allclose(np.sort(md.vertices, axis=0), np.sort(mf.vertices, axis=0))
+
+
+def test_occupancy_mode_extracts_the_threshold_surface():
+    r, eps = 0.04, 0.004
+
+    def occ(p):  # inside high, 0.5 at radius r
+        return torch.sigmoid((r - (p - CENTER).norm(dim=-1)) / eps)
+
+    for m in (
+        extract_mesh(occ, BOUNDS, resolution=64, level=0.5, inside="positive", coarse_resolution=16),
+        extract_mesh_occupancy(occ, BOUNDS, resolution=64, threshold=0.5, coarse_resolution=16),
+        extract_mesh(occ, BOUNDS, resolution=64, level=0.5, inside="positive", coarse_to_fine=False),
+    ):
+        assert m.volume == pytest.approx(4 / 3 * math.pi * r**3, rel=0.02)
+        assert np.linalg.norm(m.vertices - CENTER.numpy(), axis=1).mean() == pytest.approx(r, rel=0.01)
+
+
+def test_no_zero_crossing_gives_empty_mesh_and_warning(caplog):
+    with caplog.at_level(logging.WARNING):
+        m = extract_mesh(lambda p: p.norm(dim=-1) + 1.0, BOUNDS, resolution=32)
+    assert isinstance(m, trimesh.Trimesh) and len(m.faces) == 0
+    assert "no zero crossing" in caplog.text
+    with caplog.at_level(logging.WARNING):
+        m = extract_mesh(lambda p: torch.full((len(p),), float("nan")), BOUNDS, resolution=32)
+    assert len(m.faces) == 0 and "NaN" in caplog.text
+
+
+def test_nan_away_from_the_surface_is_treated_as_outside(caplog):
+    base = sphere_sdf(0.04)
+
+    def sdf(p):
+        v = base(p)
+        return torch.where(p[:, 0] > 0.07, torch.full_like(v, float("nan")), v)
+
+    with caplog.at_level(logging.WARNING):
+        m = extract_mesh(sdf, BOUNDS, resolution=64, coarse_resolution=16)
+    assert m.volume == pytest.approx(4 / 3 * math.pi * 0.04**3, rel=0.01)
+    assert "NaN" in caplog.text
+
+
+def test_largest_component_and_query_contract():
+    calls = []
+
+    def two_spheres(p):
+        calls.append((p.shape, p.dtype, p.device.type))
+        a = (p - torch.tensor([-0.04, 0.0, 0.0])).norm(dim=-1) - 0.03
+        b = (p - torch.tensor([0.05, 0.0, 0.0])).norm(dim=-1) - 0.015
+        return torch.minimum(a, b)
+
+    both = extract_mesh(two_spheres, BOUNDS, resolution=64, chunk=5000, coarse_resolution=16)
+    assert calls and all(
+        s[0] <= 5000 and s[1] == 3 and d == torch.float32 and dev == "cpu" for s, d, dev in calls
+    )
+    big = extract_mesh(two_spheres, BOUNDS, resolution=64, largest_component=True, coarse_resolution=16)
+    assert both.volume == pytest.approx(4 / 3 * math.pi * (0.03**3 + 0.015**3), rel=0.02)
+    assert big.volume == pytest.approx(4 / 3 * math.pi * 0.03**3, rel=0.02)
+
+
+def test_bad_bounds_and_field_output():
+    with pytest.raises(ValueError, match="bounds"):
+        extract_mesh(sphere_sdf(0.05), np.zeros((2, 3)), resolution=16)
+    with pytest.raises(ValueError, match="inside"):
+        extract_mesh(sphere_sdf(0.05), BOUNDS, resolution=16, inside="out")
+    with pytest.raises(ValueError, match="sdf_fn"):
+        extract_mesh(lambda p: p, BOUNDS, resolution=16)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_extract_on_cuda_matches_cpu():
+    m_cpu = extract_mesh(sphere_sdf(0.05), BOUNDS, resolution=64)
+    m_gpu = extract_mesh(sphere_sdf(0.05), BOUNDS, resolution=64, device="cuda")
+    assert len(m_cpu.faces) == len(m_gpu.faces)
+    assert np.allclose(np.sort(m_cpu.vertices, axis=0), np.sort(m_gpu.vertices, axis=0), atol=1e-6)
+
+
+# ---------------------------------------------------------------- evaluate() on fakes
+
+
+@dataclass
+class FakeCamera:
+    """A pinhole at distance `dist` on +z, looking at the origin."""
+
+    dist: float = 0.4
+    f: float = 200.0
+    width: int = 64
+    height: int = 64
+
+    def disk(self, radius: float) -> np.ndarray:
+        """The silhouette of a sphere of `radius` at the origin: a disk of radius f R / sqrt(D^2 - R^2)."""
+        rho = self.f * radius / math.sqrt(self.dist**2 - radius**2)
+        v, u = np.mgrid[0 : self.height, 0 : self.width] + 0.5
+        return (u - self.width / 2) ** 2 + (v - self.height / 2) ** 2 < rho**2
+
+
+@dataclass
+class FakeFrame:
+    camera: FakeCamera
+    cable_lengths: np.ndarray
+    config: int
+    split: str
+    mask_path: str | None = ""
+
+
+@dataclass
+class FakeDataset:
+    """Sphere robots: config c has ground-truth radius cable_lengths[0]."""
+
+    root: Path
+    frames: list[FakeFrame] = field(default_factory=list)
+    real: set[int] = field(default_factory=set)
+
+    def configs(self, split: str) -> dict[int, np.ndarray]:
+        return {f.config: f.cable_lengths for f in self.frames if f.split == split}
+
+    def load_mask(self, frame: FakeFrame) -> np.ndarray:
+        if frame.mask_path is None:
+            raise ValueError("frame has no mask")
+        return frame.camera.disk(float(frame.cable_lengths[0]))
+
+    def mesh_path(self, config: int) -> Path | None:
+        if config in self.real:
+            return None
+        path = self.root / "meshes" / f"c{config:03d}.ply"
+        if not path.exists():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            r = float(self.configs("test").get(config, self.configs("train").get(config))[0])
+            sphere(r).export(path)
+        return path
+
+
+class FakeModel:
+    """Predicts a sphere `offset` larger than the truth; no surface for cable lengths[1] < 0."""
+
+    def __init__(self, offset: float):
+        self.offset = offset
+
+    def mesh(self, cable_lengths: np.ndarray, resolution: int = 256) -> trimesh.Trimesh:
+        r = float(cable_lengths[0]) + self.offset
+        if cable_lengths[1] < 0:
+            r = -1.0
+        return extract_mesh(lambda p: p.norm(dim=-1) - r, BOUNDS, resolution=resolution)
+
+    def render(self, camera: FakeCamera, cable_lengths: np.ndarray) -> dict[str, np.ndarray]:
+        mask = camera.disk(float(cable_lengths[0]) + self.offset).astype(np.float32)
+        return {"rgb": np.repeat(mask[..., None], 3, axis=-1), "mask": mask}
+
+
+def make_dataset(root: Path) -> FakeDataset:
+    ds = FakeDataset(root=root, real={2})
+    lengths = {0: [0.04, 0.0], 1: [0.05, -1.0], 2: [0.045, 0.0], 3: [0.03, 0.0]}
+    for c, ls in lengths.items():
+        for v in range(3):
+            split = "train" if c == 3 else "test"
+            ds.frames.append(FakeFrame(FakeCamera(dist=0.4 + 0.05 * v), np.array(ls), c, split))
+    ds.frames.append(FakeFrame(FakeCamera(), np.array(lengths[0]), 0, "test", mask_path=None))  # left out
+    return ds
+
+
+def test_evaluate_known_answers_and_metrics_json_shape(tmp_path, caplog):
+    offset = 0.003
+    ds = make_dataset(tmp_path / "data")
+    out = tmp_path / "eval"
+    with caplog.at_level(logging.WARNING):
+        res = evaluate(
+            FakeModel(offset), ds, split="test", resolution=64, out=out, views=2, progress=False, n_points=N
+        )
+    doc = json.loads((out / "metrics.json").read_text())
+    assert set(doc) == {"per_config", "mean"}
+    assert set(doc["per_config"]) == {"0", "1", "2"}
+    for m in [*doc["per_config"].values(), doc["mean"]]:
+        assert set(m) == set(ALL_KEYS)
+
+    c0 = res["per_config"]["0"]
+    assert c0["accuracy_cm"] == pytest.approx(100 * offset, rel=0.05)
+    assert c0["completeness_cm"] == pytest.approx(100 * offset, rel=0.05)
+    assert c0["completion_ratio_2cm"] == pytest.approx(100.0)
+    assert c0["fscore_5mm"] == pytest.approx(100.0, abs=0.5)
+    # Disk radii rho ~ f R / D: IoU = (R / (R + offset))^2 up to pixels on the rim.
+    assert c0["mask_iou"] == pytest.approx(100 * (0.04 / 0.043) ** 2, abs=4.0)
+    assert 0 < c0["mask_mse"] < 0.05
+    assert (out / "meshes" / "c000.ply").is_file()
+
+    c1 = res["per_config"]["1"]  # the model predicts nothing: failed 3D metrics, file holds null
+    assert c1["accuracy_cm"] == math.inf and c1["completion_ratio_2cm"] == 0.0
+    assert doc["per_config"]["1"]["accuracy_cm"] is None
+    assert not (out / "meshes" / "c001.ply").exists()
+
+    c2 = res["per_config"]["2"]  # no ground-truth mesh (real robot): 2D only
+    assert math.isnan(c2["accuracy_cm"]) and doc["per_config"]["2"]["completeness_cm"] is None
+    assert c2["mask_iou"] == pytest.approx(100 * (0.045 / 0.048) ** 2, abs=4.0)
+
+    # Mean: inf of config 1 left out of distances, its 0 % kept in the ratio.
+    assert res["mean"]["accuracy_cm"] == pytest.approx(c0["accuracy_cm"])
+    assert res["mean"]["completion_ratio_2cm"] == pytest.approx(50.0)
+    assert doc["mean"]["mask_iou"] == pytest.approx(
+        np.mean([res["per_config"][c]["mask_iou"] for c in "012"])
+    )
+
+
+def test_evaluate_rejects_an_empty_split(tmp_path):
+    with pytest.raises(ValueError, match="split"):
+        evaluate(FakeModel(0.0), make_dataset(tmp_path), split="val", progress=False)
+
+
+# ---------------------------------------------------------------- commands
+
+
+class FakeSelfModel(FakeModel):
+    loaded: list = []
+
+    @classmethod
+    def load(cls, run: Path, device: str = "auto") -> FakeSelfModel:
+        cls.loaded.append((Path(run), device))
+        return cls(0.002)
+
+
+def test_commands_evaluate_and_mesh(tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    run.mkdir()
+    (tmp_path / "data").mkdir()
+    ds = make_dataset(tmp_path / "data")
+    # Stand-ins for softnerf.model / softnerf.data, so this test needs only the eval stage.
+    fake_model, fake_data = types.ModuleType("softnerf.model"), types.ModuleType("softnerf.data")
+    fake_model.SelfModel = FakeSelfModel
+    fake_data.load_dataset = lambda root: ds
+    monkeypatch.setitem(sys.modules, "softnerf.model", fake_model)
+    monkeypatch.setitem(sys.modules, "softnerf.data", fake_data)
+
+    commands.evaluate(run, tmp_path / "data", resolution=48, views=1, device="cpu")
+    doc = json.loads((run / "eval_test" / "metrics.json").read_text())
+    assert set(doc["per_config"]) == {"0", "1", "2"}
+    assert FakeSelfModel.loaded[-1] == (run, "cpu")
+
+    out = tmp_path / "m.ply"
+    commands.mesh(run, (0.04, 0.0), out, resolution=48)
+    m = trimesh.load(out)
+    assert np.linalg.norm(m.vertices, axis=1).mean() == pytest.approx(0.042, rel=0.01)
+    with pytest.raises(ValueError, match="no surface"):
+        commands.mesh(run, (0.04, -1.0), tmp_path / "n.ply", resolution=32)
+    assert not (tmp_path / "n.ply").exists()
+    with pytest.raises(ValueError, match=".ply"):
+        commands.mesh(run, (0.04, 0.0), tmp_path / "m.obj")
+    with pytest.raises(FileNotFoundError, match="run"):
+        commands.mesh(tmp_path / "missing", (0.04, 0.0), out)

@@ -1,0 +1,116 @@
+"""Hash grid, fields and the SelfModel plug-in API (untrained models: structure, not quality)."""
+
+import numpy as np
+import pytest
+import torch
+
+from softnerf.config import HashGridConfig, tiny
+from softnerf.model import HashGrid, SelfModel
+
+BOX = np.array([[-0.05, -0.2, -0.2], [0.25, 0.2, 0.2]])
+RANGE = np.array([[0.15, 0.2]] * 4)
+
+
+def _grid(**kw):
+    torch.manual_seed(0)
+    cfg = HashGridConfig(n_levels=4, features_per_level=2, log2_table_size=10, base_resolution=4, max_resolution=64)
+    for k, v in kw.items():
+        setattr(cfg, k, v)
+    g = HashGrid(cfg)
+    with torch.no_grad():
+        g.table.uniform_(-1, 1)
+    return g
+
+
+def test_hash_grid_dense_and_hashed_levels():
+    g = _grid()
+    assert g.resolution_list[0] == 4 and g.resolution_list[-1] == 64
+    assert bool(g.dense[0]) and not bool(g.dense[-1])  # 5^3 fits a 1024 table, 65^3 does not
+    assert g(torch.rand(10, 3)).shape == (10, 8)
+
+
+def test_hash_grid_is_continuous_and_trilinear():
+    g = _grid()
+    x = torch.rand(200, 3) * 0.9 + 0.05
+    eps = 1e-5
+    jump = (g(x + eps) - g(x)).abs().max()
+    assert jump < 1e-2  # no jumps across cell borders
+    # exactly linear along an axis inside one cell of the coarsest level only
+    g1 = _grid(n_levels=1, max_resolution=4)
+    a = torch.tensor([[0.30, 0.3, 0.3]])
+    b = torch.tensor([[0.45, 0.3, 0.3]])  # same cell: [0.25, 0.5)
+    mid = (a + b) / 2
+    assert torch.allclose(g1(mid), (g1(a) + g1(b)) / 2, atol=1e-6)
+    # at a grid corner the feature is the corner's table entry
+    corner = torch.tensor([[0.25, 0.5, 0.75]])  # (1, 2, 3) on the 4-grid
+    idx = 1 + 2 * 5 + 3 * 25
+    assert torch.allclose(g1(corner)[0], g1.table[idx], atol=1e-6)
+
+
+def test_hash_grid_progressive_mask():
+    g = _grid()
+    x = torch.rand(50, 3)
+    full = g(x)
+    g.set_active_levels(2)
+    part = g(x)
+    assert torch.equal(part[:, :4], full[:, :4])
+    assert torch.count_nonzero(part[:, 4:]) == 0
+    part.sum().backward()
+    # inactive levels get no gradient
+    fine_rows = slice(int(g.offsets[2]), None)
+    assert torch.count_nonzero(g.table.grad[fine_rows]) == 0
+
+
+def test_geometric_init_is_a_closed_sphere():
+    model = SelfModel.create(tiny(), BOX, RANGE, device="cpu")
+    cables = RANGE.mean(axis=1)
+    center = BOX.mean(axis=0)
+    scale = (BOX[1] - BOX[0]).max() / 2
+    inside = model.sdf(center[None], cables)
+    outside = model.sdf((center + [0, 0, 0.19])[None], cables)
+    assert inside[0] < 0 < outside[0]
+    r = tiny().field.init_radius * scale
+    dirs = np.random.default_rng(0).normal(size=(100, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    assert (model.sdf(center + 0.6 * r * dirs, cables) < 0).all()  # a closed surface near radius r
+    assert (model.sdf(center + 1.4 * r * dirs, cables) > 0).all()
+
+
+def test_sdf_api_shapes_types_and_batching():
+    model = SelfModel.create(tiny(), BOX, RANGE, device="cpu")
+    pts = np.random.default_rng(0).uniform(BOX[0], BOX[1], size=(50, 3))
+    one = model.sdf(pts, RANGE[:, 0])
+    assert isinstance(one, np.ndarray) and one.shape == (50,)
+    cables = np.random.default_rng(1).uniform(RANGE[:, 0], RANGE[:, 1], size=(1000, 4))
+    many = model.sdf(pts, cables, chunk=4096)  # chunked over cable sets
+    assert many.shape == (1000, 50)
+    np.testing.assert_allclose(many[3], model.sdf(pts, cables[3]), atol=1e-5)
+    t = model.sdf(torch.as_tensor(pts), torch.as_tensor(cables[:2]))
+    assert isinstance(t, torch.Tensor) and t.shape == (2, 50)
+    # differentiable in the cable lengths (gradient-based planning)
+    c = torch.tensor(cables[0], requires_grad=True)
+    model.sdf(torch.as_tensor(pts, dtype=torch.float32), c).sum().backward()
+    assert c.grad is not None and torch.isfinite(c.grad).all()
+
+
+def test_sdf_bad_input():
+    model = SelfModel.create(tiny(), BOX, RANGE, device="cpu")
+    with pytest.raises(ValueError, match="cable_lengths"):
+        model.sdf(np.zeros((3, 3)), np.zeros(3))
+    with pytest.raises(ValueError, match="points"):
+        model.sdf(np.zeros((3, 2)), np.zeros(4))
+    with pytest.raises(ValueError, match="NaN"):
+        model.sdf(np.zeros((3, 3)), np.array([np.nan, 0, 0, 0]))
+
+
+def test_save_load_roundtrip(tmp_path):
+    model = SelfModel.create(tiny(), BOX, RANGE, device="cpu")
+    pts = np.random.default_rng(0).uniform(BOX[0], BOX[1], size=(20, 3))
+    model.save(tmp_path / "m.pt")
+    again = SelfModel.load(tmp_path / "m.pt", device="cpu")
+    np.testing.assert_allclose(model.sdf(pts, RANGE[:, 1]), again.sdf(pts, RANGE[:, 1]), atol=1e-6)
+    (tmp_path / "bad.pt").write_bytes(b"not a model")
+    with pytest.raises(ValueError, match="bad.pt"):
+        SelfModel.load(tmp_path / "bad.pt")
+    with pytest.raises(FileNotFoundError):
+        SelfModel.load(tmp_path / "empty_run_dir_missing")
