@@ -194,6 +194,22 @@ def test_backdrop_is_textured_but_not_in_the_mask():
     assert background.std(axis=0).min() > 5  # a texture, not a flat colour
 
 
+def test_culling_to_the_footprint_changes_nothing():
+    mesh, cam = _sphere_view(radius=0.05)
+    caster = RayCaster([robot_surface(mesh)])
+    assert caster.footprint(cam) is not None and len(caster.footprint(cam)) < 0.5 * cam.width * cam.height
+    # Also a sphere cut by the image border (shifted principal point).
+    shifted = Camera(cam.c2w, cam.fx, cam.fy, 5.0, 90.0, cam.width, cam.height)
+    for c in (cam, shifted):
+        a, b = caster.render(c), caster.render(c, cull=False)
+        assert a.mask.any()
+        np.testing.assert_array_equal(a.rgb, b.rgb)
+        np.testing.assert_array_equal(a.mask, b.mask)
+        np.testing.assert_array_equal(a.depth, b.depth)
+        origins, dirs = c.rays()
+        np.testing.assert_array_equal(caster.render(c, rays=(origins, dirs)).mask, b.mask)
+
+
 def test_raycaster_reuses_scene_for_many_views():
     mesh, _ = _sphere_view()
     caster = RayCaster([robot_surface(mesh)])
@@ -401,7 +417,6 @@ def _rasterise(mesh: trimesh.Trimesh, frame: dict, intr: dict) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def tiny_dataset(tmp_path_factory) -> Path:
-    pytest.importorskip("softnerf.robot.mechanics")
     from softnerf.data import simulate_dataset
 
     out = tmp_path_factory.mktemp("sim") / "tiny"
@@ -443,7 +458,6 @@ def test_simulated_dataset_contents(tiny_dataset):
 
 
 def test_simulate_is_deterministic_and_refuses_overwrite(tmp_path):
-    pytest.importorskip("softnerf.robot.mechanics")
     from softnerf.data import simulate_dataset
 
     kw = dict(preset="tiny", configs=3, views=2, resolution=24, test_configs=1, progress=False, workers=1)

@@ -147,6 +147,9 @@ def test_antagonistic_pulls_compress_the_trunk(trunk: TrunkSpec) -> None:
     assert abs(pulled.tip_position[1]) < 1e-6
 
 
+@pytest.mark.filterwarnings(
+    "ignore:`torch.jit.script` is deprecated:DeprecationWarning"
+)  # torch.func internals
 def test_analytic_derivatives_match_autograd(trunk: TrunkSpec) -> None:
     rod = build_rod(trunk)
     chain = Chain(rod)

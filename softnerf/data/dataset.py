@@ -144,12 +144,20 @@ class Dataset:
         _check_shape(raw.shape[:2], frame.camera, frame.depth_path, "depth_path")
         return np.where(raw > 0, raw * scale, np.inf).astype(np.float32)
 
+    def config_info(self, config: int) -> dict[str, Any]:
+        """What transforms.json's `configs` records about a configuration (simulated data: achieved
+        cable lengths, tensions, the backbone `centerline` (K, 3), ...); {} if nothing."""
+        for record in self.meta.get("configs", []):
+            if record.get("config") == config:
+                return dict(record)
+        return {}
+
     def mesh_path(self, config: int) -> Path | None:
         """The ground-truth mesh of a configuration (simulated data), or None."""
-        for record in self.meta.get("configs", []):
-            if record.get("config") == config and record.get("mesh_path"):
-                path = self.root / record["mesh_path"]
-                return path if path.is_file() else None
+        record = self.config_info(config)
+        if record.get("mesh_path"):
+            path = self.root / record["mesh_path"]
+            return path if path.is_file() else None
         path = self.root / "meshes" / f"{config_name(config)}.ply"
         return path if path.is_file() else None
 
@@ -347,13 +355,26 @@ def _json_ready(value: Any) -> Any:
     return value
 
 
+def _dumps(value: Any, indent: int = 0) -> str:
+    """JSON with objects spread over lines but every list of numbers, and every element of a list of
+    objects (e.g. a frame), on one line: readable and a fraction of `indent=2`'s size."""
+    pad = "  " * (indent + 1)
+    if isinstance(value, dict) and value:
+        items = [f"{pad}{json.dumps(k)}: {_dumps(v, indent + 1)}" for k, v in value.items()]
+        return "{\n" + ",\n".join(items) + "\n" + "  " * indent + "}"
+    if isinstance(value, list) and value and all(isinstance(v, dict) for v in value):
+        lines = ",\n".join(pad + json.dumps(v, allow_nan=False) for v in value)
+        return "[\n" + lines + "\n" + "  " * indent + "]"
+    return json.dumps(value, allow_nan=False)
+
+
 def write_json(path: Path, data: Any) -> None:
     """Write JSON atomically (temp file in the same folder, then os.replace)."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "w") as f:
-            json.dump(_json_ready(data), f, indent=2)
+            f.write(_dumps(_json_ready(data)))
             f.write("\n")
         os.replace(tmp, path)
     except BaseException:

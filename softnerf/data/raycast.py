@@ -103,12 +103,13 @@ class RayCaster:
     _scene: rtcore_scene.EmbreeScene = field(init=False, repr=False)
     _vertex_normals: list[np.ndarray] = field(init=False, repr=False)
     _face_normals: list[np.ndarray] = field(init=False, repr=False)
+    _bounds: list[np.ndarray] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not self.surfaces:
             raise ValueError("surfaces: the scene needs at least one surface")
         self._scene = rtcore_scene.EmbreeScene()
-        self._vertex_normals, self._face_normals = [], []
+        self._vertex_normals, self._face_normals, self._bounds = [], [], []
         for i, surface in enumerate(self.surfaces):
             mesh = surface.mesh
             if len(mesh.faces) == 0:
@@ -120,6 +121,7 @@ class RayCaster:
                 np.ascontiguousarray(mesh.faces, dtype=np.int32),
             )
             self._face_normals.append(np.asarray(mesh.face_normals, dtype=np.float64))
+            self._bounds.append(np.asarray(mesh.bounds, dtype=np.float64))
             self._vertex_normals.append(np.asarray(mesh.vertex_normals, dtype=np.float64))
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> Hits:
@@ -145,20 +147,63 @@ class RayCaster:
         n = (1.0 - u - v) * vn[tri[:, 0]] + u * vn[tri[:, 1]] + v * vn[tri[:, 2]]
         return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
+    def footprint(self, camera: Camera, pad: int = 2) -> np.ndarray | None:
+        """Flat indices (row-major) of the pixels that can see any surface, or None for all of them.
+
+        The union of the image rectangles of every surface's bounding box (exact for a pinhole camera
+        when the box is in front of it: the projection of a convex box is the hull of its projected
+        corners). Surfaces around or behind the camera (a backdrop room) and distorted cameras give None.
+        """
+        if camera.has_distortion:
+            return None
+        lo, hi = np.array([np.inf, np.inf]), np.array([-np.inf, -np.inf])
+        for bounds in self._bounds:
+            corners = bounds[np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)]), [0, 1, 2]]
+            uv, depth = camera.project(corners)
+            if np.any(depth <= 1e-9):
+                return None
+            lo, hi = np.minimum(lo, uv.min(axis=0)), np.maximum(hi, uv.max(axis=0))
+        c0, r0 = np.maximum(np.floor(lo).astype(int) - pad, 0)
+        c1, r1 = np.minimum(np.ceil(hi).astype(int) + pad, [camera.width, camera.height])
+        if c0 == 0 and r0 == 0 and c1 == camera.width and r1 == camera.height:
+            return None
+        if c1 <= c0 or r1 <= r0:
+            return np.zeros(0, dtype=np.int64)
+        return (np.arange(r0, r1)[:, None] * camera.width + np.arange(c0, c1)[None, :]).ravel()
+
     def render(
         self,
         camera: Camera,
         shading: Shading = DEFAULT_SHADING,
         rays: tuple[np.ndarray, np.ndarray] | None = None,
+        cull: bool = True,
     ) -> RenderResult:
         """Render one view: RGB, exact robot mask, depth along the viewing axis.
 
-        `rays` may pass `camera.rays()` computed earlier (to reuse them for many shapes).
+        With `cull`, only the pixels of the scene's image footprint are cast. `rays` may pass
+        `camera.rays()` (all pixels) computed earlier, to reuse them for many shapes.
         """
-        origins, dirs = camera.rays() if rays is None else rays
+        h, w = camera.height, camera.width
+        sel = self.footprint(camera) if cull else None
+        if rays is None:
+            origins, dirs = camera.rays(None if sel is None else np.stack([sel % w, sel // w], axis=1))
+        else:
+            origins, dirs = rays if sel is None else (rays[0][sel], rays[1][sel])
+        rgb = np.empty((h * w, 3), dtype=np.uint8)
+        rgb[:] = np.clip(np.rint(np.asarray(shading.background) * 255.0), 0, 255).astype(np.uint8)
+        mask = np.zeros(h * w, dtype=bool)
+        depth = np.full(h * w, np.inf, dtype=np.float32)
+        if len(dirs):
+            colour, hit_mask, hit_depth = self._shade(camera, origins, dirs, shading)
+            where = slice(None) if sel is None else sel
+            rgb[where], mask[where], depth[where] = colour, hit_mask, hit_depth
+        return RenderResult(rgb=rgb.reshape(h, w, 3), mask=mask.reshape(h, w), depth=depth.reshape(h, w))
+
+    def _shade(
+        self, camera: Camera, origins: np.ndarray, dirs: np.ndarray, shading: Shading
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         hits = self.cast(origins, dirs)
-        n_pix = len(dirs)
-        colour = np.empty((n_pix, 3), dtype=np.float64)
+        colour = np.empty((len(dirs), 3), dtype=np.float64)
         colour[:] = shading.background
         light_dirs = np.array([d for d, _ in shading.lights], dtype=np.float64)
         light_dirs /= np.linalg.norm(light_dirs, axis=1, keepdims=True)
@@ -181,14 +226,9 @@ class RayCaster:
             colour[index] = albedo * intensity[:, None]
         robot_ids = np.array([k for k, s in enumerate(self.surfaces) if s.is_robot], dtype=np.int64)
         mask = np.isin(hits.surface, robot_ids)
-        depth = hits.t * (dirs @ camera.forward)
-        h, w = camera.height, camera.width
+        depth = (hits.t * (dirs @ camera.forward)).astype(np.float32)
         rgb = np.clip(np.rint(colour * 255.0), 0, 255).astype(np.uint8)
-        return RenderResult(
-            rgb=rgb.reshape(h, w, 3),
-            mask=mask.reshape(h, w),
-            depth=depth.astype(np.float32).reshape(h, w),
-        )
+        return rgb, mask, depth
 
 
 def robot_surface(mesh: trimesh.Trimesh, albedo: Albedo = ROBOT_GREY) -> Surface:

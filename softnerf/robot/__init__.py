@@ -1,4 +1,11 @@
-"""The simulated cable-driven soft trunk: spec, mechanics (discrete elastic rod), surface mesh."""
+"""The simulated cable-driven soft trunk (modelled on SofaGym's Trunk).
+
+- `TrunkSpec`: geometry, material, cables, mechanics settings; `robot.json` (save/load),
+  `damaged(k)`, `rest_cable_lengths()`, `cable_length_range`, `cable_names`, `workspace_box()`.
+- `simulate_shape(spec, cable_lengths)` / `simulate_shapes(spec, batch)`: static equilibrium of a
+  discrete elastic rod with pull-only cables -> `RobotShape` (backbone, frames, radii, tensions,
+  and `.mesh`, the watertight swept surface in metres).
+"""
 
 from softnerf.robot.mechanics import simulate_shape, simulate_shapes
 from softnerf.robot.shape import RobotShape

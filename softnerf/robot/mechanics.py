@@ -109,7 +109,7 @@ class _Problem:
         return e_el + st.gravity_energy, st.lengths
 
     def derivatives(self, q: np.ndarray, lam: np.ndarray):
-        """Potential, its gradient, lengths, their Jacobian, Hessian of the Lagrangian."""
+        """Pi, grad Pi, cable lengths, their Jacobian, Hessian of Pi + lam . lengths."""
         st, g_grav, J, W = self.chain.derivatives(q, lam)
         e_el, g_el, h_el = self.elastic(q)
         H = W + np.diag(h_el)
@@ -401,7 +401,8 @@ def simulate_shapes(
     Args:
         spec: the trunk.
         cable_lengths: (B, C) commanded cable lengths (m).
-        workers: processes; None picks min(2, cores) for batches of 8 or more, 1 runs in this process.
+        workers: processes; None picks min(2, cores) for batches of 64 or more (a solve takes ~0.05 s
+            of CPU, so smaller batches are not worth the processes), 1 runs in this process.
         progress: show a progress bar.
         warm_start: start each solve from the previous solution of the batch (faster for a smooth
             sequence of settings, slower for scattered ones). Off: every shape is solved from the rest
@@ -414,7 +415,7 @@ def simulate_shapes(
         _check_lengths(spec, row)
     B = len(arr)
     if workers is None:
-        workers = min(2, os.cpu_count() or 1) if B >= 8 else 1
+        workers = min(2, os.cpu_count() or 1) if B >= 64 else 1
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     workers = min(workers, max(B, 1))

@@ -60,13 +60,16 @@ class TrunkSpec:
         neck_radii: core radius at each neck centre.
         neck_half_width: half the axial width of a V-shaped neck; the radius rises linearly from the
             neck radius at the centre to the outer taper at +-neck_half_width.
-        youngs_modulus: E of the silicone.
+        youngs_modulus: E of the silicone. SofaGym's 450 kPa makes this rod model (which resolves
+            the 2 mm neck cores) hang almost vertically; 14 MPa gives a free tip sag of ~10 % of
+            the length (19.8 mm), which is what a visible, not dominant, sag asks for.
         poisson_ratio: nu (shear modulus G = E / (2 (1 + nu))).
         density: mass density.
         cable_angles_deg: angular position of each cable around the axis, in the (d1, d2) plane.
         cable_radius_base: distance of the cables from the axis at the base face.
         cable_radius_tip: distance of the cables from the axis at `intact_length` (linear in between).
-        max_contraction: cable length range below the rest length (m).
+        max_contraction: cable length range below the rest length (m); 12 mm bends the trunk by
+            102-105 degrees with one cable.
         max_extension: cable length range above the rest length (m); a cable longer than the trunk
             needs is slack. Bending by theta lengthens the opposite cable by about r theta, so this
             must be about max_contraction for a single cable to bend the trunk freely.

@@ -1,0 +1,103 @@
+"""A tiny training end to end on a dataset the test simulates: it learns, it resumes, it refuses bad input."""
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from softnerf.config import tiny
+from softnerf.data import load_dataset, simulate_dataset
+from softnerf.model import SelfModel
+from softnerf.train.trainer import Trainer, train_run
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data") / "tiny"
+    simulate_dataset(root, preset="tiny", seed=3, progress=False)
+    return root
+
+
+def _cfg(iters=300):
+    cfg = tiny()
+    cfg.train.iters = iters
+    return cfg
+
+
+def _mask_iou(model, dataset, frame):
+    pred = model.render(frame.camera, frame.cable_lengths)["mask"] > 0.5
+    gt = dataset.load_mask(frame)
+    return (pred & gt).sum() / max((pred | gt).sum(), 1)
+
+
+def test_tiny_training_learns_the_silhouettes(tiny_data, tmp_path):
+    dataset = load_dataset(tiny_data)
+    frame = dataset.split("train")[0]
+    cfg = _cfg()
+    torch.manual_seed(0)
+    before = SelfModel.create(cfg, dataset.scene_box, dataset.cable_length_range, device="cpu")
+    iou_before = _mask_iou(before, dataset, frame)
+    model = train_run(tiny_data, tmp_path / "run", cfg, device="cpu", progress=False)
+    with open(tmp_path / "run" / "log.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    first = np.mean([float(r["mask"]) for r in rows[:3]])
+    last = np.mean([float(r["mask"]) for r in rows[-3:]])
+    assert last < 0.6 * first, (first, last)
+    iou_after = _mask_iou(model, dataset, frame)
+    assert iou_after > max(0.3, iou_before + 0.1), (iou_before, iou_after)
+    # its mesh overlaps the ground truth: most predicted vertices lie near the true surface
+    import trimesh
+
+    gt = trimesh.load(dataset.mesh_path(frame.config))
+    mesh = model.mesh(frame.cable_lengths, resolution=64)
+    assert len(mesh.faces) > 0
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(gt.sample(5000, seed=0) if hasattr(gt, "sample") else gt.vertices).query(mesh.vertices)
+    assert np.median(d) < 0.02
+    for name in ("config.json", "log.csv", "model.pt", "summary.json", "checkpoints/last.pt"):
+        assert (tmp_path / "run" / name).exists(), name
+
+
+def test_resume_matches_an_uninterrupted_run(tiny_data, tmp_path):
+    cfg = _cfg(iters=40)
+    full = train_run(tiny_data, tmp_path / "full", cfg, device="cpu", progress=False)
+    # the same run killed at 20 iterations (its last checkpoint), then resumed
+    dataset = load_dataset(tiny_data)
+    cfg_half = _cfg(iters=40)
+    cfg_half.train.checkpoint_every = 20
+    part = tmp_path / "part"
+    part.mkdir()
+    cfg_half.save(part / "config.json")
+    trainer = Trainer(cfg_half, dataset, out=part, device="cpu", progress=False)
+    trainer.train(iters=20)
+    (part / "model.pt").unlink()
+    resumed = train_run(tiny_data, part, cfg_half, device="cpu", resume=True, progress=False)
+    pts = np.random.default_rng(0).uniform(dataset.scene_box[0], dataset.scene_box[1], size=(200, 3))
+    c = dataset.frames[0].cable_lengths
+    np.testing.assert_allclose(full.sdf(pts, c), resumed.sdf(pts, c), atol=1e-4)
+    with open(part / "log.csv") as fh:
+        iters = [int(r["iter"]) for r in csv.DictReader(fh)]
+    assert iters == sorted(set(iters)) and iters[-1] == 40
+
+
+def test_bad_input_is_refused_and_nothing_is_overwritten(tiny_data, tmp_path):
+    cfg = _cfg(iters=5)
+    run = tmp_path / "run"
+    train_run(tiny_data, run, cfg, device="cpu", progress=False)
+    stamp = (run / "model.pt").stat().st_mtime_ns
+    with pytest.raises(FileExistsError, match="--resume"):
+        train_run(tiny_data, run, cfg, device="cpu", progress=False)
+    other = _cfg(iters=5)
+    other.train.lr = 0.5
+    with pytest.raises(ValueError, match="train.lr"):
+        train_run(tiny_data, run, other, device="cpu", resume=True, progress=False)
+    assert (run / "model.pt").stat().st_mtime_ns == stamp
+    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+        train_run(tiny_data, tmp_path / "new", cfg, device="cpu", resume=True, progress=False)
+    # a model with another cable count cannot continue on this dataset
+    dataset = load_dataset(tiny_data)
+    three = SelfModel.create(cfg, dataset.scene_box, dataset.cable_length_range[:3], device="cpu")
+    with pytest.raises(ValueError, match="cables"):
+        Trainer(cfg, dataset, model=three, device="cpu", progress=False)
