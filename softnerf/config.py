@@ -58,6 +58,7 @@ class RenderConfig:
     n_uniform: int = 64  # Q uniform samples per ray
     n_importance: int = 64  # Q importance samples (NeuS hierarchical up-sampling)
     up_sample_steps: int = 4  # fixed-sharpness steps, inv_s = 64 * 2^i as in NeuS
+    n_uniform_render: int | None = None  # uniform samples kept in the rendered set (None = all, NeuS)
     perturb: bool = True
     box_margin: float = 0.05  # fraction of the scene box added on each side for near/far
 
@@ -138,7 +139,9 @@ def _from_dict(cls: type, data: dict[str, Any], source: str) -> Any:
     for key, value in data.items():
         if key not in fields:
             raise ValueError(f"{source}: unknown field {key!r} in {cls.__name__}")
-        default = fields[key].default_factory() if fields[key].default_factory is not dataclasses.MISSING else None
+        default = (
+            fields[key].default_factory() if fields[key].default_factory is not dataclasses.MISSING else None
+        )
         if dataclasses.is_dataclass(default):
             kwargs[key] = _from_dict(type(default), value, f"{source}.{key}")
         else:
@@ -161,18 +164,19 @@ def fast() -> Config:
     cfg.field.kinematic_width = 64
     cfg.field.sdf_width = 64
     cfg.field.sdf_depth = 3
-    cfg.render = RenderConfig(n_uniform=32, n_importance=16, up_sample_steps=2)
+    # a dense SDF-only search (64) but a short differentiable pass: 16 uniform + 32 importance samples
+    cfg.render = RenderConfig(n_uniform=64, n_importance=32, up_sample_steps=2, n_uniform_render=16)
     cfg.train = TrainConfig(
         iters=3000,
         lr=1e-2,
-        lr_mlp=2e-3,
+        lr_mlp=1e-3,
         warmup_iters=100,
         rays_per_image=64,
         images_per_iter=8,
-        n_error_rays=16,
-        coarse_iters=1000,
-        error_refresh_every=250,
-        error_refresh_images=512,
+        n_error_rays=32,  # the robot covers ~1.5% of a 200 px image: half the rays from the error PDF
+        coarse_iters=100,
+        error_refresh_every=200,
+        error_refresh_images=1024,
         start_levels=2,
         level_every=250,
         cos_anneal_iters=1000,
@@ -197,16 +201,16 @@ def tiny() -> Config:
     cfg.field.color_width = 16
     cfg.field.init_fit_steps = 40
     cfg.trbst = TRBSTConfig(pos_frequencies=4, cmd_frequencies=2, branch_width=32)
-    cfg.render = RenderConfig(n_uniform=16, n_importance=8, up_sample_steps=1)
+    cfg.render = RenderConfig(n_uniform=48, n_importance=16, up_sample_steps=2, n_uniform_render=8)
     cfg.train = TrainConfig(
-        iters=200,
+        iters=400,
         lr=1e-2,
-        lr_mlp=3e-3,
+        lr_mlp=1e-3,
         warmup_iters=10,
         rays_per_image=64,
         images_per_iter=2,
-        n_error_rays=16,
-        coarse_iters=100,
+        n_error_rays=32,
+        coarse_iters=50,
         error_downsample=8,
         error_refresh_every=50,
         start_levels=2,

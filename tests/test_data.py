@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 import trimesh
 from PIL import Image
-from skimage.draw import polygon as fill_polygon
 
 from softnerf.data import Camera, DatasetError, DatasetWriter, camera_rig, load_dataset, look_at
 from softnerf.data.raycast import RayCaster, make_backdrop, mask_from_colour, render_mesh, robot_surface
@@ -401,17 +400,36 @@ def test_cable_lengths_quasi_random_and_deterministic():
 # ---------------------------------------------------------------- simulated datasets (the real robot)
 def _rasterise(mesh: trimesh.Trimesh, frame: dict, intr: dict) -> np.ndarray:
     """Silhouette of `mesh` by filling its projected triangles, with the pinhole formula applied here
-    to transforms.json's numbers (camera-to-world, OpenGL axes): pixel centres inside a triangle."""
+    to transforms.json's numbers (camera-to-world, OpenGL axes): the pixels whose centre lies in a
+    triangle (edge functions, vectorised over triangles, one pass per offset in the bounding boxes)."""
     c2w = np.array(frame["transform_matrix"])
     p = (np.asarray(mesh.vertices) - c2w[:3, 3]) @ c2w[:3, :3]
     z = -p[:, 2]
     assert np.all(z > 0)
-    u = intr["cx"] + intr["fl_x"] * p[:, 0] / z
-    v = intr["cy"] - intr["fl_y"] * p[:, 1] / z
+    uv = np.stack([intr["cx"] + intr["fl_x"] * p[:, 0] / z, intr["cy"] - intr["fl_y"] * p[:, 1] / z], axis=1)
+    tri = uv[np.asarray(mesh.faces)]  # (F, 3, 2)
+    lo = np.floor(tri.min(axis=1) - 0.5).astype(int)
+    span = np.ceil(tri.max(axis=1) - 0.5).astype(int) - lo + 1
     out = np.zeros((intr["h"], intr["w"]), bool)
-    for tri in np.asarray(mesh.faces):
-        rr, cc = fill_polygon(v[tri] - 0.5, u[tri] - 0.5, shape=out.shape)
-        out[rr, cc] = True
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+
+    def edge(p0, p1, q):
+        return (p1[:, 0] - p0[:, 0]) * (q[:, 1] - p0[:, 1]) - (p1[:, 1] - p0[:, 1]) * (q[:, 0] - p0[:, 0])
+
+    for dx in range(span[:, 0].max()):
+        for dy in range(span[:, 1].max()):
+            pix = lo + [dx, dy]
+            q = pix + 0.5
+            e = np.stack([edge(a, b, q), edge(b, c, q), edge(c, a, q)], axis=1)
+            inside = (np.all(e >= 0, axis=1) | np.all(e <= 0, axis=1)) & (dx < span[:, 0]) & (dy < span[:, 1])
+            ok = (
+                inside
+                & (pix[:, 0] >= 0)
+                & (pix[:, 0] < out.shape[1])
+                & (pix[:, 1] >= 0)
+                & (pix[:, 1] < out.shape[0])
+            )
+            out[pix[ok, 1], pix[ok, 0]] = True
     return out
 
 
@@ -472,3 +490,57 @@ def test_simulate_is_deterministic_and_refuses_overwrite(tmp_path):
     assert not np.allclose(
         np.stack(list(load_dataset(c).configs().values())), np.stack(list(load_dataset(b).configs().values()))
     )
+
+
+def test_damaged_dataset_shares_commands_box_and_cameras(tmp_path):
+    from softnerf.data import simulate_dataset
+
+    kw = dict(preset="tiny", configs=2, views=2, resolution=24, test_configs=1, progress=False, workers=1)
+    intact = load_dataset(simulate_dataset(tmp_path / "intact", seed=2, **kw))
+    damaged = load_dataset(simulate_dataset(tmp_path / "damaged", seed=2, damage=2, **kw))
+    assert damaged.robot["removed_discs"] == 2 and damaged.robot["length"] < intact.robot["length"]
+    np.testing.assert_allclose(damaged.scene_box, intact.scene_box)
+    np.testing.assert_allclose(damaged.cable_length_range, intact.cable_length_range)
+    for c, lengths in intact.configs().items():
+        np.testing.assert_allclose(damaged.configs()[c], lengths)
+        physical = np.array(damaged.config_info(c)["physical_cable_lengths"])
+        # The winches pull the same amount: the physical lengths keep the same contraction from rest.
+        lost = intact.robot["length"] - damaged.robot["length"]
+        assert np.all(lengths - physical > 0.9 * lost) and np.all(lengths - physical < lost + 1e-3)
+        reach = [np.asarray(trimesh.load(ds.mesh_path(c)).vertices)[:, 0].max() for ds in (intact, damaged)]
+        assert reach[1] < reach[0]
+    for fi, fd in zip(intact.frames, damaged.frames):
+        np.testing.assert_allclose(fd.camera.c2w, fi.camera.c2w)
+
+
+def test_per_frame_intrinsics_roundtrip(tmp_path):
+    cams = camera_rig(BOX.mean(0), 0.5, n_views=2, width=24, box=BOX)
+    odd = Camera(cams[1].c2w, 30.0, 31.0, 10.5, 8.5, 20, 16, k1=0.01)
+    mesh = trimesh.creation.icosphere(2, radius=0.05)
+    with DatasetWriter(tmp_path / "ds", cable_names=NAMES, cable_length_range=RANGE, scene_box=BOX) as w:
+        for v, cam in enumerate([cams[0], odd]):
+            r = render_mesh(mesh, cam)
+            w.add_frame(camera=cam, cable_lengths=RANGE[:, 0], config=0, split="train", view=v, image=r.rgb)
+    ds = load_dataset(tmp_path / "ds")
+    assert ds.frames[0].mask_path is None
+    back = ds.frames[1].camera
+    got = (back.fx, back.fy, back.cx, back.cy, back.width, back.height, back.k1)
+    assert got == (30, 31, 10.5, 8.5, 20, 16, 0.01)
+    assert ds.load_image(ds.frames[1]).shape == (16, 20, 3)
+    with pytest.raises(DatasetError, match="mask_path"):
+        ds.load_mask(ds.frames[0])
+
+
+def test_simulate_command_line(tmp_path, capsys):
+    from softnerf.cli import main
+
+    args = ["simulate", "--out", str(tmp_path / "ds"), "--preset", "tiny", "--configs", "2", "--views", "2"]
+    args += ["--resolution", "16", "--test-configs", "1", "--workers", "1"]
+    main(args)
+    assert "2 configurations (1 train, 1 test)" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as info:
+        main(args)
+    assert info.value.code == 1 and "already exists" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(args[:-2] + ["--test-configs", "2", "--overwrite"])
+    assert "test_configs" in capsys.readouterr().err

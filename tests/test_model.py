@@ -13,7 +13,9 @@ RANGE = np.array([[0.15, 0.2]] * 4)
 
 def _grid(**kw):
     torch.manual_seed(0)
-    cfg = HashGridConfig(n_levels=4, features_per_level=2, log2_table_size=10, base_resolution=4, max_resolution=64)
+    cfg = HashGridConfig(
+        n_levels=4, features_per_level=2, log2_table_size=10, base_resolution=4, max_resolution=64
+    )
     for k, v in kw.items():
         setattr(cfg, k, v)
     g = HashGrid(cfg)

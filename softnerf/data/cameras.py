@@ -154,9 +154,11 @@ class Camera:
         y = (v - self.cy) / self.fy
         if self.has_distortion:
             x, y = self._undistort(x, y)
-        d_cam = np.stack([x, -y, -np.ones_like(x)], axis=1)  # OpenGL camera axes
-        d = d_cam @ self.c2w[:3, :3].T
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        # Camera-frame direction (x, -y, -1) in OpenGL axes, rotated to the world. Written out rather
+        # than as an (N, 3) @ (3, 3) product, which multi-threaded BLAS makes slow for large N.
+        r = self.c2w[:3, :3]
+        d = x[:, None] * r[:, 0] - y[:, None] * r[:, 1] - r[:, 2]
+        d /= np.sqrt(np.einsum("ij,ij->i", d, d))[:, None]
         origins = np.broadcast_to(self.c2w[:3, 3], d.shape).copy()
         return origins, d
 
@@ -174,7 +176,8 @@ class Camera:
         points = np.asarray(points, dtype=np.float64)
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"points: expected an (N, 3) array, got shape {points.shape}")
-        p_cam = (points - self.c2w[:3, 3]) @ self.c2w[:3, :3]
+        rel = points - self.c2w[:3, 3]
+        p_cam = np.stack([rel @ self.c2w[:3, k] for k in range(3)], axis=1)
         depth = -p_cam[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             x = np.where(depth > 0, p_cam[:, 0] / depth, np.nan)

@@ -66,3 +66,6 @@ def simulate(
         f"{len(ds.frames)} images, in {time.perf_counter() - start:.1f} s"
     )
     print(f"  scene box (m): {ds.scene_box.round(4).tolist()}; preview: {path / 'preview.png'}")
+    unconverged = [c for c in ds.configs() if not ds.config_info(c).get("converged", True)]
+    if unconverged:
+        print(f"  warning: the mechanics did not converge for configurations {unconverged}")

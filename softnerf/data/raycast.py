@@ -100,6 +100,7 @@ class RayCaster:
     """An Embree scene of surfaces, built once and cast against many times (e.g. all views of a shape)."""
 
     surfaces: Sequence[Surface]
+    chunk: int = 1 << 16
     _scene: rtcore_scene.EmbreeScene = field(init=False, repr=False)
     _vertex_normals: list[np.ndarray] = field(init=False, repr=False)
     _face_normals: list[np.ndarray] = field(init=False, repr=False)
@@ -185,18 +186,20 @@ class RayCaster:
         """
         h, w = camera.height, camera.width
         sel = self.footprint(camera) if cull else None
-        if rays is None:
-            origins, dirs = camera.rays(None if sel is None else np.stack([sel % w, sel // w], axis=1))
-        else:
-            origins, dirs = rays if sel is None else (rays[0][sel], rays[1][sel])
+        if sel is None:
+            sel = np.arange(h * w)
         rgb = np.empty((h * w, 3), dtype=np.uint8)
         rgb[:] = np.clip(np.rint(np.asarray(shading.background) * 255.0), 0, 255).astype(np.uint8)
         mask = np.zeros(h * w, dtype=bool)
         depth = np.full(h * w, np.inf, dtype=np.float32)
-        if len(dirs):
-            colour, hit_mask, hit_depth = self._shade(camera, origins, dirs, shading)
-            where = slice(None) if sel is None else sel
-            rgb[where], mask[where], depth[where] = colour, hit_mask, hit_depth
+        # In chunks: bounded memory and cache-sized temporaries for large images.
+        for start in range(0, len(sel), self.chunk):
+            idx = sel[start : start + self.chunk]
+            if rays is None:
+                origins, dirs = camera.rays(np.stack([idx % w, idx // w], axis=1))
+            else:
+                origins, dirs = rays[0][idx], rays[1][idx]
+            rgb[idx], mask[idx], depth[idx] = self._shade(camera, origins, dirs, shading)
         return RenderResult(rgb=rgb.reshape(h, w, 3), mask=mask.reshape(h, w), depth=depth.reshape(h, w))
 
     def _shade(

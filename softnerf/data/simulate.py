@@ -85,27 +85,6 @@ class _RenderJob:
     depth: bool
 
 
-_RAY_CACHE: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
-_RAY_CACHE_MAX = 4_000_000  # rays kept per process (float32: about 100 MB)
-
-
-def _cached_rays(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-    """camera.rays(), remembered per process: every configuration is seen by the same cameras."""
-    key = (
-        np.concatenate(
-            [camera.c2w.ravel(), [camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height]]
-        ).tobytes()
-        + np.array([camera.k1, camera.k2, camera.p1, camera.p2]).tobytes()
-    )
-    rays = _RAY_CACHE.get(key)
-    if rays is None:
-        origins, dirs = camera.rays()
-        rays = (origins.astype(np.float32), dirs.astype(np.float32))
-        if sum(len(o) for o, _ in _RAY_CACHE.values()) + len(rays[0]) <= _RAY_CACHE_MAX:
-            _RAY_CACHE[key] = rays
-    return rays
-
-
 def _render_config(job: _RenderJob) -> list[int]:
     """Render and write every view of one configuration; returns the robot's pixel count per view."""
     import trimesh
@@ -118,7 +97,7 @@ def _render_config(job: _RenderJob) -> list[int]:
     root = Path(job.root)
     counts = []
     for camera, name in zip(job.cameras, job.names):
-        result = caster.render(camera, rays=_cached_rays(camera))
+        result = caster.render(camera)
         write_png(root / "images" / f"{name}.png", result.rgb)
         write_png(root / "masks" / f"{name}.png", encode_mask(result.mask))
         if job.depth:
@@ -188,14 +167,17 @@ def simulate_dataset(
             200 px) or "tiny" (6 x 8 at 64 px, 2 test).
         configs, views, resolution, test_configs: override the preset's sizes.
         seed: seeds the cable lengths and the choice of test configurations.
-        damage: remove the last `damage` discs of the trunk (same cameras and scene box).
+        damage: remove the last `damage` discs of the trunk (same cameras and scene box). The frames'
+            `cable_lengths` stay the intact trunk's commands (the same numbers as the undamaged
+            dataset of the same seed); the damaged trunk is driven with them less `damage_offset`
+            (recorded per configuration as `physical_cable_lengths`).
         backdrop: render a textured room around the robot (for structure-from-motion); masks still
             hold the robot only.
         overwrite: replace an existing dataset at `out`.
         workers: processes for mechanics and rendering (default: up to 2).
         progress: show progress bars.
         depth: also write 16-bit depth PNGs.
-        spec: a robot spec (default `TrunkSpec()`), before damage.
+        spec: the intact robot's spec (default `TrunkSpec()`).
 
     Returns:
         the dataset folder.
@@ -216,17 +198,19 @@ def simulate_dataset(
     check_target(out, overwrite)
     workers = min(2, os.cpu_count() or 1) if workers is None else max(1, workers)
 
-    spec = TrunkSpec() if spec is None else spec
-    if damage:
-        spec = spec.damaged(damage)
-    length_range = np.asarray(spec.cable_length_range, dtype=np.float64)
+    intact = TrunkSpec() if spec is None else spec
+    spec = intact.damaged(damage) if damage else intact
+    # Commands live in the intact trunk's range; a damaged trunk's winches pull the same amounts, so
+    # its physical cable lengths are the commands less the lost rest length (see `damage_offset`).
+    length_range = np.asarray(intact.cable_length_range, dtype=np.float64)
+    offset = damage_offset(intact, spec)
     scene_box = np.asarray(spec.workspace_box(), dtype=np.float64)
     lengths = sample_cable_lengths(length_range, n_configs, seed)
     test_ids = set(choose_test_configs(n_configs, n_test, seed).tolist())
     cameras, radius = dataset_cameras(scene_box, n_views, res)
     names = [[view_name(c, v, n_views) for v in range(n_views)] for c in range(n_configs)]
 
-    shapes = simulate_shapes(spec, lengths, workers=workers, progress=progress)
+    shapes = simulate_shapes(spec, lengths - offset, workers=workers, progress=progress)
     settings = {
         "preset": preset,
         "configs": n_configs,
@@ -238,6 +222,7 @@ def simulate_dataset(
         "backdrop": backdrop,
         "depth": depth,
         "sampler": "scrambled Halton over cable_length_range",
+        "damage_offset": offset.tolist(),
         "rig": {"center": scene_box.mean(axis=0).tolist(), "radius": radius, "views": n_views},
     }
     writer = DatasetWriter(
@@ -273,9 +258,11 @@ def simulate_dataset(
                 c,
                 cable_lengths=lengths[c].tolist(),
                 split=split,
+                physical_cable_lengths=(lengths[c] - offset).tolist(),
                 achieved_cable_lengths=np.asarray(shape.cable_lengths).tolist(),
                 tensions=np.asarray(shape.tensions).tolist(),
                 centerline=np.asarray(shape.centerline).tolist(),
+                converged=bool(getattr(shape, "converged", True)),
                 robot_pixels=counts[c],
             )
             for v, camera in enumerate(cameras):
@@ -292,6 +279,18 @@ def simulate_dataset(
         writer.write_robot(_robot_record(spec, damage))
         _write_preview(writer, names, sorted(test_ids))
     return out
+
+
+def damage_offset(intact: Any, damaged: Any) -> np.ndarray:
+    """(C,) metres to subtract from an intact-trunk command to drive a damaged trunk the same way.
+
+    The cables of a damaged trunk end at its new tip, so they are shorter at rest; the winches still
+    pull in the same amount for the same command. The offset is the difference of the two trunks' rest
+    cable lengths, which is the shift between their cable-length ranges. Zero when undamaged.
+    """
+    a = np.asarray(intact.cable_length_range, dtype=np.float64)
+    b = np.asarray(damaged.cable_length_range, dtype=np.float64)
+    return a[:, 0] - b[:, 0]
 
 
 def _robot_record(spec: Any, damage: int) -> dict[str, Any]:

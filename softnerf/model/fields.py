@@ -24,7 +24,9 @@ class SceneNormalization(nn.Module):
         box = torch.as_tensor(np.asarray(scene_box, dtype=np.float32))
         rng = torch.as_tensor(np.asarray(cable_length_range, dtype=np.float32))
         if box.shape != (2, 3) or not bool((box[1] > box[0]).all()):
-            raise ValueError(f"scene_box must be [[xmin, ymin, zmin], [xmax, ymax, zmax]], got {box.tolist()}")
+            raise ValueError(
+                f"scene_box must be [[xmin, ymin, zmin], [xmax, ymax, zmax]], got {box.tolist()}"
+            )
         if rng.ndim != 2 or rng.shape[1] != 2 or not bool((rng[:, 1] > rng[:, 0]).all()):
             raise ValueError(f"cable_length_range must be (C, 2) with max > min, got {rng.tolist()}")
         self.register_buffer("scene_box", box)

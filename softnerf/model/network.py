@@ -52,7 +52,7 @@ class SelfModelNet(nn.Module):
         return ((x >= box[0]) & (x <= box[1])).all(dim=-1)
 
     def sdf_normalized(self, x: torch.Tensor, f_k: torch.Tensor) -> torch.Tensor:
-        """SDF in the normalised frame; for TRBST `threshold - occupancy` (a level function, not a distance)."""
+        """SDF in the normalised frame; for TRBST `threshold - occupancy` (a level function)."""
         if self.method == "softnerf":
             return self.field.sdf(x, f_k)
         return self.cfg.trbst.occupancy_threshold - self.field.occupancy(x, f_k)
@@ -99,7 +99,8 @@ class SelfModelNet(nn.Module):
                 sdf, h = field.sdf_and_features(x, fk)
                 offsets = torch.eye(3, device=x.device, dtype=x.dtype) * fd_eps
                 grads = [
-                    (field.sdf(x + offsets[i], fk) - field.sdf(x - offsets[i], fk)) / (2 * fd_eps) for i in range(3)
+                    (field.sdf(x + offsets[i], fk) - field.sdf(x - offsets[i], fk)) / (2 * fd_eps)
+                    for i in range(3)
                 ]
                 grad = torch.stack(grads, dim=-1)
             else:

@@ -1,9 +1,9 @@
 """`SelfModel`: the plug-in. Everything other code needs from a trained self-model.
 
-    model = SelfModel.load("runs/trunk")
-    d = model.sdf(points, cable_lengths)        # (P,) or (B, P), metres, numpy or torch as given
-    mesh = model.mesh(cable_lengths)            # trimesh.Trimesh in metres
-    out = model.render(camera, cable_lengths)   # {"rgb": (H, W, 3), "mask": (H, W), "depth": (H, W)}
+model = SelfModel.load("runs/trunk")
+d = model.sdf(points, cable_lengths)        # (P,) or (B, P), metres, numpy or torch as given
+mesh = model.mesh(cable_lengths)            # trimesh.Trimesh in metres
+out = model.render(camera, cable_lengths)   # {"rgb": (H, W, 3), "mask": (H, W), "depth": (H, W)}
 """
 
 from __future__ import annotations
@@ -62,7 +62,9 @@ class SelfModel:
         atomic_write(Path(path), lambda tmp: torch.save(self.checkpoint(), tmp))
 
     @classmethod
-    def from_checkpoint(cls, ckpt: dict[str, Any], device: str | torch.device = "auto", source: str = "") -> SelfModel:
+    def from_checkpoint(
+        cls, ckpt: dict[str, Any], device: str | torch.device = "auto", source: str = ""
+    ) -> SelfModel:
         for key in ("format", "config", "scene_box", "cable_length_range", "state_dict"):
             if key not in ckpt:
                 raise ValueError(f"{source}: not a SoftNeRF model (field {key!r} missing)")
@@ -121,7 +123,7 @@ class SelfModel:
         c = c[None] if single else c
         if c.ndim != 2 or c.shape[1] != self.num_cables:
             raise ValueError(
-                f"cable_lengths: expected ({self.num_cables},) or (B, {self.num_cables}), got {tuple(c.shape)}"
+                f"cable_lengths: expected ({self.num_cables},) or (B, {self.num_cables}), got {tuple(c.shape)}"  # noqa: E501
             )
         if not bool(torch.isfinite(c).all()):
             raise ValueError("cable_lengths: contains NaN or inf")
@@ -147,7 +149,9 @@ class SelfModel:
                 if P <= chunk:
                     rows.append(self.net.sdf(p, fk))
                 else:
-                    rows.append(torch.cat([self.net.sdf(p[i : i + chunk], fk) for i in range(0, P, chunk)], dim=1))
+                    rows.append(
+                        torch.cat([self.net.sdf(p[i : i + chunk], fk) for i in range(0, P, chunk)], dim=1)
+                    )
             out = torch.cat(rows, dim=0)
         out = out[0] if single else out
         return out.detach().cpu().numpy() if as_numpy else out
@@ -167,7 +171,10 @@ class SelfModel:
                 return self.net.sdf(x.to(self.device, torch.float32), f_k)[0]
 
             return extract_mesh(
-                sdf_fn, self.scene_box if bounds is None else bounds, resolution=resolution, device=self.device
+                sdf_fn,
+                self.scene_box if bounds is None else bounds,
+                resolution=resolution,
+                device=self.device,
             )
 
     def render(
@@ -191,7 +198,9 @@ class SelfModel:
         K = torch.tensor([camera.fx, camera.fy, camera.cx, camera.cy], dtype=torch.float32, device=dev)
         n = pixels.shape[0]
         with torch.no_grad():
-            f_k = self.net.kinematic_features(torch.as_tensor(cable_lengths, device=dev).float().reshape(1, -1))
+            f_k = self.net.kinematic_features(
+                torch.as_tensor(cable_lengths, device=dev).float().reshape(1, -1)
+            )
             outs: dict[str, list[torch.Tensor]] = {"rgb": [], "mask": [], "depth": []}
             for i in range(0, n, chunk):
                 px = pixels[i : i + chunk].to(dev)

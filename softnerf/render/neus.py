@@ -101,7 +101,11 @@ def sample_along_rays(
     training: bool,
 ) -> torch.Tensor:
     """Q uniform distances in [near, far] (jittered while training) plus Q importance distances from
-    `up_sample_steps` NeuS steps at inv_s = 64 * 2^i. Returns sorted distances (R, 2Q)."""
+    `up_sample_steps` NeuS steps at inv_s = 64 * 2^i. Returns sorted distances (R, S).
+
+    The search for the surface uses all uniform samples (SDF only, no gradients); the rendered set keeps
+    `n_uniform_render` of them (evenly strided; None = all, as in NeuS) plus all importance samples, so a
+    dense, cheap search does not make the expensive differentiable pass longer."""
     R, n = rays_o.shape[0], cfg.n_uniform
     t = torch.linspace(0.0, 1.0, n, device=rays_o.device)
     z = near[:, None] + (far - near)[:, None] * t[None, :]
@@ -111,19 +115,27 @@ def sample_along_rays(
         z = torch.maximum(torch.minimum(z, far[:, None]), near[:, None])
     if cfg.n_importance <= 0 or cfg.up_sample_steps <= 0:
         return z
+    z_uniform = z
     ray_index = torch.arange(R, device=rays_o.device)
     with torch.no_grad():
         pts = rays_o[:, None, :] + rays_d[:, None, :] * z[..., None]
         sdf = sdf_fn(pts.reshape(-1, 3), ray_index.repeat_interleave(z.shape[1])).reshape(R, -1)
         per_step = cfg.n_importance // cfg.up_sample_steps
+        new = []
         for i in range(cfg.up_sample_steps):
             n_new = per_step if i < cfg.up_sample_steps - 1 else cfg.n_importance - per_step * i
             z_new = up_sample(rays_o, rays_d, z, sdf, n_new, 64.0 * 2**i, deterministic=not training)
+            new.append(z_new)
+            if i == cfg.up_sample_steps - 1:
+                break  # the last step's SDF values are not needed here
             pts = rays_o[:, None, :] + rays_d[:, None, :] * z_new[..., None]
             sdf_new = sdf_fn(pts.reshape(-1, 3), ray_index.repeat_interleave(n_new)).reshape(R, -1)
             z, order = torch.sort(torch.cat([z, z_new], dim=-1), dim=-1)
             sdf = torch.cat([sdf, sdf_new], dim=-1).gather(-1, order)
-    return z
+    keep = cfg.n_uniform_render
+    if keep is not None and keep < n:
+        z_uniform = z_uniform[:, torch.linspace(0, n - 1, keep, device=z.device).round().long()]
+    return torch.sort(torch.cat([z_uniform, *new], dim=-1), dim=-1).values
 
 
 def render_neus(
@@ -153,7 +165,8 @@ def render_neus(
     # cos-annealing: early on the estimate ignores the sign of the ray-gradient cosine
     true_cos = (dirs * grad).sum(dim=-1)
     iter_cos = -(
-        torch.relu(-true_cos * 0.5 + 0.5) * (1.0 - cos_anneal_ratio) + torch.relu(-true_cos) * cos_anneal_ratio
+        torch.relu(-true_cos * 0.5 + 0.5) * (1.0 - cos_anneal_ratio)
+        + torch.relu(-true_cos) * cos_anneal_ratio
     )
     sdf_prev = sdf - iter_cos * dists * 0.5  # estimated s_i at the section's start
     sdf_next = sdf + iter_cos * dists * 0.5  # and s_{i+1} at its end

@@ -48,5 +48,10 @@ def render_occupancy(
     depth = (weights * z).sum(dim=-1) / pixel.clamp_min(1e-6)
     inside = inside_box(pts.reshape(-1, 3)).reshape(R, n_samples)
     return RenderOutput(
-        rgb=pixel[:, None].expand(R, 3), mask=pixel, depth=depth, weights=weights, gradients=None, inside=inside
+        rgb=pixel[:, None].expand(R, 3),
+        mask=pixel,
+        depth=depth,
+        weights=weights,
+        gradients=None,
+        inside=inside,
     )

@@ -44,7 +44,9 @@ class ErrorGuidedPixelSampler:
         ray-generator's +0.5 lands on the block centre."""
         rows = torch.arange(self.h, dtype=torch.float32) * self.N + min(self.N, self.height) / 2 - 0.5
         cols = torch.arange(self.w, dtype=torch.float32) * self.N + min(self.N, self.width) / 2 - 0.5
-        rr, cc = torch.meshgrid(rows.clamp(max=self.height - 1), cols.clamp(max=self.width - 1), indexing="ij")
+        rr, cc = torch.meshgrid(
+            rows.clamp(max=self.height - 1), cols.clamp(max=self.width - 1), indexing="ij"
+        )
         return torch.stack([cc.reshape(-1), rr.reshape(-1)], dim=-1)
 
     def downsample_mask(self, mask: torch.Tensor) -> torch.Tensor:
@@ -54,12 +56,14 @@ class ErrorGuidedPixelSampler:
         if pad_h or pad_w:  # blocks at the border average only their real pixels
             ones = torch.nn.functional.pad(torch.ones_like(m), (0, pad_w, 0, pad_h))
             m = torch.nn.functional.pad(m, (0, pad_w, 0, pad_h))
-            return (
-                torch.nn.functional.avg_pool2d(m, self.N) / torch.nn.functional.avg_pool2d(ones, self.N)
-            )[0, 0]
+            return (torch.nn.functional.avg_pool2d(m, self.N) / torch.nn.functional.avg_pool2d(ones, self.N))[
+                0, 0
+            ]
         return torch.nn.functional.avg_pool2d(m, self.N)[0, 0]
 
-    def update(self, image_id: int, rendered_down: torch.Tensor, mask_down: torch.Tensor, iteration: int) -> None:
+    def update(
+        self, image_id: int, rendered_down: torch.Tensor, mask_down: torch.Tensor, iteration: int
+    ) -> None:
         self.error_maps[image_id] = (rendered_down.reshape(self.h, self.w).cpu() - mask_down.cpu()).abs()
         self.updated_at[image_id] = iteration
 
@@ -72,7 +76,9 @@ class ErrorGuidedPixelSampler:
         B = image_ids.shape[0]
         err = self.error_maps[image_ids].reshape(B, -1) + self.floor
         # blocks at the border are smaller: weight each block's PDF mass by its pixel count
-        block = torch.multinomial(err * self._block_area().reshape(1, -1), n, replacement=True, generator=generator)
+        block = torch.multinomial(
+            err * self._block_area().reshape(1, -1), n, replacement=True, generator=generator
+        )
         by, bx = block // self.w, block % self.w
         r0, c0 = by * self.N, bx * self.N
         bh = (self.height - r0).clamp(max=self.N)

@@ -2,10 +2,10 @@
 
 Schedule (all in `TrainConfig`):
 - iterations < coarse_iters: pixels drawn uniformly (the coarse phase of Sec. II-C);
-- at coarse_iters: the error map of every training image is rendered (error_downsample = N);
-- afterwards: every `error_refresh_every` iterations the `error_refresh_images` maps refreshed longest
-  ago are rendered again (0 = all of them), and each image's rays are `n_error_rays` drawn from its
-  error-map PDF plus `rays_per_image - n_error_rays` drawn uniformly (64 + 192 in the paper);
+- at coarse_iters, and every `error_refresh_every` iterations after it, the `error_refresh_images` error
+  maps refreshed longest ago (never-rendered first; 0 = all of them) are rendered at 1/N resolution
+  (error_downsample = N); a map not rendered yet is uniform. Each image's rays are `n_error_rays`
+  drawn from its error-map PDF plus `rays_per_image - n_error_rays` drawn uniformly (64 + 192 in the paper);
 - hash levels switched on coarse to fine: start_levels, one more every level_every iterations;
 - Adam, linear warm-up then cosine decay of the learning rates; NeuS cos-annealing over cos_anneal_iters.
 """
@@ -32,7 +32,19 @@ from softnerf.train.losses import color_loss, eikonal_loss, mask_loss, psnr
 from softnerf.train.samplers import ErrorGuidedPixelSampler, UniformPixelSampler
 from softnerf.utils import atomic_write, atomic_write_text, resolve_device, setup_cpu
 
-LOG_FIELDS = ["iter", "seconds", "loss", "color", "eikonal", "mask", "psnr", "mask_error", "inv_s", "levels", "lr"]
+LOG_FIELDS = [
+    "iter",
+    "seconds",
+    "loss",
+    "color",
+    "eikonal",
+    "mask",
+    "psnr",
+    "mask_error",
+    "inv_s",
+    "levels",
+    "lr",
+]
 
 
 class TrainImages:
@@ -90,6 +102,7 @@ class Trainer:
         self.out = Path(out) if out is not None else None
         self.progress = progress
         self.data = TrainImages(dataset)
+        fresh = model is None
         if model is None:
             torch.manual_seed(self.tcfg.seed)
             model = SelfModel.create(
@@ -101,10 +114,16 @@ class Trainer:
             )
         self.model = model
         self.net = model.net.to(self.device)
+        if fresh:
+            self.init_background()
         self.generator = torch.Generator().manual_seed(self.tcfg.seed)
         self.uniform = UniformPixelSampler(self.data.height, self.data.width)
         self.error_sampler = ErrorGuidedPixelSampler(
-            len(self.data), self.data.height, self.data.width, self.tcfg.error_downsample, self.tcfg.error_floor
+            len(self.data),
+            self.data.height,
+            self.data.width,
+            self.tcfg.error_downsample,
+            self.tcfg.error_floor,
         )
         grid_params = [p for n, p in self.net.named_parameters() if "hash_grid" in n]
         other = [p for n, p in self.net.named_parameters() if "hash_grid" not in n]
@@ -115,6 +134,15 @@ class Trainer:
         self.iteration = 0
         self.elapsed = 0.0
         self.callbacks: list[Any] = []  # f(trainer) called every log_every iterations
+
+    @torch.no_grad()
+    def init_background(self) -> None:
+        """Start the learned background colour at the mean colour of the training pixels outside the
+        masks (else the colour loss first spends hundreds of steps, and the geometry, on the background)."""
+        outside = self.data.mask[:64] == 0
+        if bool(outside.any()):
+            mean = self.data.rgb[:64][outside].float().mean(dim=0) / 255.0
+            self.net.background.copy_(torch.logit(mean.clamp(0.02, 0.98)))
 
     # -- schedules -------------------------------------------------------------------------------
     def lr_factor(self, it: int) -> float:
@@ -146,7 +174,9 @@ class Trainer:
         else:
             idx = self.uniform.sample(image_ids, t.rays_per_image, self.generator)
         img, col, row = idx.unbind(-1)
-        rays_o, rays_d = pixel_rays(self.data.c2w[img], self.data.intrinsics[img], torch.stack([col, row], -1))
+        rays_o, rays_d = pixel_rays(
+            self.data.c2w[img], self.data.intrinsics[img], torch.stack([col, row], -1)
+        )
         dev = self.device
         return {
             "rays_o": rays_o.to(dev),
@@ -213,7 +243,9 @@ class Trainer:
     def mask_from_rays(self, rays_o: torch.Tensor, rays_d: torch.Tensor, f_k: torch.Tensor) -> torch.Tensor:
         net = self.net
         if net.method == "trbst":
-            return net.render_rays(rays_o, rays_d, f_k.expand(rays_o.shape[0], -1), training=False).mask.clamp(0, 1)
+            return net.render_rays(
+                rays_o, rays_d, f_k.expand(rays_o.shape[0], -1), training=False
+            ).mask.clamp(0, 1)
         o = net.norm.points(rays_o)
         box = net.norm.box_normalized()
         margin = (box[1] - box[0]) * self.cfg.render.box_margin
@@ -242,9 +274,12 @@ class Trainer:
         t, it = self.tcfg, self.iteration
         if not t.error_guide or it < t.coarse_iters:
             return
-        if it == t.coarse_iters or not self.error_sampler.ready:
-            self.refresh_error_maps(torch.arange(len(self.data)))
-        elif (it - t.coarse_iters) % t.error_refresh_every == 0:
+        # maps not rendered yet stay uniform (all ones), so their images are sampled uniformly
+        if (
+            it == t.coarse_iters
+            or not self.error_sampler.ready
+            or (it - t.coarse_iters) % t.error_refresh_every == 0
+        ):
             k = len(self.data) if t.error_refresh_images <= 0 else min(len(self.data), t.error_refresh_images)
             self.refresh_error_maps(self.error_sampler.stalest(k))
 
@@ -297,7 +332,9 @@ class Trainer:
             if self.iteration % t.log_every == 0 or self.iteration == total:
                 row = self._log_row(acc)
                 acc = []
-                bar.set_postfix(loss=f"{row['loss']:.4f}", psnr=f"{row['psnr']:.1f}", mask_err=f"{row['mask_error']:.3f}")
+                bar.set_postfix(
+                    loss=f"{row['loss']:.4f}", psnr=f"{row['psnr']:.1f}", mask_err=f"{row['mask_error']:.3f}"
+                )
                 if log_path is not None:
                     self._append_log(log_path, row)
                 for cb in self.callbacks:
@@ -339,7 +376,11 @@ class Trainer:
             return
         with path.open() as fh:
             rows = [r for r in csv.DictReader(fh) if int(r["iter"]) <= self.iteration]
-        text = ",".join(LOG_FIELDS) + "\n" + "".join(",".join(str(r[k]) for k in LOG_FIELDS) + "\n" for r in rows)
+        text = (
+            ",".join(LOG_FIELDS)
+            + "\n"
+            + "".join(",".join(str(r[k]) for k in LOG_FIELDS) + "\n" for r in rows)
+        )
         atomic_write_text(path, text)
 
 
@@ -365,7 +406,9 @@ def train_run(
         saved = Config.load(cfg_path)
         if saved.to_dict() != config.to_dict():
             diff = _config_diff(saved.to_dict(), config.to_dict())
-            raise ValueError(f"{cfg_path}: the run was made with another config ({diff}); resume with the same options")
+            raise ValueError(
+                f"{cfg_path}: the run was made with another config ({diff}); resume with the same options"
+            )
     elif out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out}: run folder exists and is not empty; use --resume or another --out")
     out.mkdir(parents=True, exist_ok=True)

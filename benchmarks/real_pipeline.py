@@ -1,0 +1,279 @@
+"""The real-robot pipeline end to end on a simulated phone capture (the paper's Sec. III-E / Fig. 8).
+
+Stages (each timed):
+  1. capture: `simulate_capture`: A actuations, one hand-held video each (textured room, blur, H.264);
+  2. import: `import_capture` (sharp frames, colour-key masks, pycolmap poses, normalisation), the last
+     actuation held out; checked against the truth: registered frames, pose errors after a similarity
+     alignment, mask IoU;
+  3. a "true" dataset with the same images but the true cameras and exact masks (metres, the robot's
+     frame);
+  4. training (`--preset`, `--iters`): SoftNeRF and TRBST on the imported dataset, SoftNeRF on the true one;
+  5. Fig. 8: mask MSE / IoU on the held-out actuation, against the exact masks (and, for the imported
+     models, against the colour-keyed input masks), and pictures of predicted vs input masks.
+
+The paper's scale is `--actuations 21 --video-frames 88 --frames 22 --width 1024 --height 576` (hours on a
+2-core CPU). Prints a table; writes JSON to --out and pictures to --pictures.
+
+    python benchmarks/real_pipeline.py --actuations 6 --frames 10 --width 480 --height 270 --iters 600
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _timed(label: str, times: dict[str, float]):
+    class _T:
+        def __enter__(self):
+            self.t = time.perf_counter()
+            print(f"[{label}] ...", flush=True)
+
+        def __exit__(self, *exc):
+            times[label] = round(time.perf_counter() - self.t, 1)
+            print(f"[{label}] {times[label]} s", flush=True)
+
+    return _T()
+
+
+def true_dataset(imported: Path, capture: Path, out: Path) -> Path:
+    """The imported dataset's frames with the true cameras (metres) and the exact masks."""
+    from softnerf.data import DatasetWriter, load_dataset
+    from softnerf.data.capture import load_capture_truth
+
+    ds = load_dataset(imported)
+    truth = load_capture_truth(capture)
+    writer = DatasetWriter(
+        out,
+        cable_names=ds.cable_names,
+        cable_length_range=ds.cable_length_range,
+        scene_box=np.asarray(truth.data["scene_box"]),
+        overwrite=True,
+        meta={"source": "simulated capture, true poses and masks", "from": str(imported)},
+    )
+    with writer:
+        for c in ds.configs():
+            info = ds.config_info(c)
+            for v, (frame, index) in enumerate(zip(ds.frames_of(c), info["frames"])):
+                writer.add_frame(
+                    camera=truth.camera(info["name"], int(index)),
+                    cable_lengths=frame.cable_lengths,
+                    config=c,
+                    split=frame.split,
+                    image=ds.load_image(frame),
+                    mask=truth.mask(info["name"], int(index)),
+                    view=v,
+                    name=frame.image_path.stem,
+                )
+            writer.add_config(c, name=info["name"], frames=info["frames"])
+    return out
+
+
+def train(data: Path, out: Path, method: str, preset: str, iters: int | None, threads: int) -> Any:
+    from softnerf.config import preset as make_preset
+    from softnerf.train.trainer import train_run
+
+    cfg = make_preset(preset)
+    cfg.method = method
+    if iters is not None:
+        cfg.train.iters = iters
+    cfg.train.threads = threads
+    # Real captures: the background is a textured room the model does not hold; colour only on the robot.
+    cfg.train.color_loss_in_mask_only = True
+    if out.exists():
+        shutil.rmtree(out)
+    return train_run(data, out, cfg, device="auto", progress=False)
+
+
+def held_out_masks(model: Any, data: Path, capture: Path) -> tuple[dict[str, float], list[tuple]]:
+    """Mask metrics of `model` on the test frames of `data`: against the exact masks and the dataset's."""
+    from softnerf.data import load_dataset
+    from softnerf.data.capture import load_capture_truth
+    from softnerf.eval.metrics import mask_metrics
+
+    ds = load_dataset(data)
+    truth = load_capture_truth(capture)
+    exact, given, pictures = [], [], []
+    for c in ds.configs("test"):
+        info = ds.config_info(c)
+        for frame, index in zip(ds.frames_of(c), info["frames"]):
+            pred = np.clip(model.render(frame.camera, frame.cable_lengths, with_rgb=False)["mask"], 0, 1)
+            true_mask = truth.mask(info["name"], int(index))
+            exact.append(mask_metrics(pred, true_mask))
+            given.append(mask_metrics(pred, ds.load_mask(frame)))
+            pictures.append((ds.load_image(frame), ds.load_mask(frame), pred, true_mask))
+    mean = lambda rows, k: float(np.mean([r[k] for r in rows]))  # noqa: E731
+    return {
+        "mask_mse_vs_exact": mean(exact, "mask_mse"),
+        "mask_iou_vs_exact": mean(exact, "mask_iou"),
+        "mask_mse_vs_input": mean(given, "mask_mse"),
+        "mask_iou_vs_input": mean(given, "mask_iou"),
+        "views": len(exact),
+    }, pictures
+
+
+def picture_sheet(rows: dict[str, list[tuple]], path: Path, max_views: int = 4) -> None:
+    """Per method one row: input image with the input mask's outline, then predicted masks (grey) with
+    the exact mask's outline (red) for up to `max_views` held-out views."""
+    import cv2
+    from PIL import Image
+
+    tiles_rows = []
+    for name, pics in rows.items():
+        picks = np.unique(np.linspace(0, len(pics) - 1, min(max_views, len(pics))).round().astype(int))
+        tiles = []
+        for k in picks:
+            rgb, mask, pred, exact = pics[k]
+            if not tiles:
+                shown = rgb.copy()
+                cs, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
+                cv2.drawContours(shown, cs, -1, (255, 255, 0), 1)
+                tiles.append(shown)
+            grey = np.repeat((255 * pred).astype(np.uint8)[..., None], 3, axis=-1)
+            cs, _ = cv2.findContours(exact.astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
+            cv2.drawContours(grey, cs, -1, (255, 0, 0), 1)
+            cv2.putText(grey, name, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 255, 0), 1)
+            tiles.append(grey)
+        tiles_rows.append(np.concatenate(tiles, axis=1))
+    width = max(r.shape[1] for r in tiles_rows)
+    sheet = np.concatenate(
+        [np.pad(r, ((0, 2), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in tiles_rows]
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(sheet).save(path)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--actuations", type=int, default=6)
+    ap.add_argument("--video-frames", type=int, default=36, help="frames per simulated video")
+    ap.add_argument("--frames", type=int, default=12, help="frames kept per video by the importer")
+    ap.add_argument("--width", type=int, default=480)
+    ap.add_argument("--height", type=int, default=270)
+    ap.add_argument("--k1", type=float, default=0.0, help="radial distortion of the simulated phone")
+    ap.add_argument("--preset", default="fast")
+    ap.add_argument("--iters", type=int, default=None, help="training iterations (default: the preset's)")
+    ap.add_argument("--methods", nargs="*", default=["softnerf", "trbst", "softnerf_true"])
+    ap.add_argument("--first-octave", type=int, default=-1, help="SIFT first octave (0 = faster)")
+    ap.add_argument("--threads", type=int, default=1, help="CPU threads for SfM and training")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--work", type=Path, default=Path("runs/real_pipeline"))
+    ap.add_argument("--out", type=Path, default=Path("benchmarks/real_pipeline.json"))
+    ap.add_argument("--pictures", type=Path, default=Path("docs/results/real_pipeline"))
+    args = ap.parse_args()
+    os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
+
+    from softnerf.data import load_dataset
+    from softnerf.data.capture import (
+        CaptureSettings,
+        HandheldPath,
+        PhoneCamera,
+        load_capture_truth,
+        pose_errors,
+        simulate_capture,
+    )
+    from softnerf.data.real.colmap import SfMOptions
+    from softnerf.data.real.importer import ImportOptions, import_capture
+
+    times: dict[str, float] = {}
+    work = args.work
+    work.mkdir(parents=True, exist_ok=True)
+    capture = work / "capture"
+    settings = CaptureSettings(
+        actuations=args.actuations,
+        path=HandheldPath(frames=args.video_frames),
+        phone=PhoneCamera(width=args.width, height=args.height, k1=args.k1),
+        seed=args.seed,
+    )
+    with _timed("capture", times):
+        simulate_capture(capture, settings, overwrite=True, progress=False)
+    names = load_capture_truth(capture).names
+    imported = work / "imported"
+    options = ImportOptions(
+        frames=args.frames,
+        test_configs=(names[-1],),
+        overwrite=True,
+        sfm=SfMOptions(threads=args.threads, first_octave=args.first_octave),
+    )
+    with _timed("import", times):
+        import_capture(imported, capture / "cables.csv", capture / "videos", options)
+    ds = load_dataset(imported)
+    truth = load_capture_truth(capture)
+    err = pose_errors(ds, truth)
+    ious = []
+    for c in ds.configs():
+        info = ds.config_info(c)
+        for frame, index in zip(ds.frames_of(c), info["frames"]):
+            m, g = ds.load_mask(frame), truth.mask(info["name"], int(index))
+            ious.append(float((m & g).sum() / max((m | g).sum(), 1)))
+    poses_info = ds.meta["import"]["poses"]
+    import_report = {
+        "frames_kept": args.frames * args.actuations,
+        "frames_registered": len(ds.frames),
+        "rotation_error_deg": {"max": float(err.rotation_deg.max()), "mean": float(err.rotation_deg.mean())},
+        "position_error_share_of_scene": {
+            "max": float(err.position.max() / err.scene_size),
+            "mean": float(err.position.mean() / err.scene_size),
+        },
+        "scene_size_m": err.scene_size,
+        "mask_iou": {"mean": float(np.mean(ious)), "min": float(np.min(ious))},
+        "sfm_seconds": poses_info.get("seconds"),
+        "points3D": poses_info.get("points3D"),
+        "reprojection_error_px": poses_info.get("mean_reprojection_error_px"),
+    }
+    print(json.dumps(import_report, indent=1))
+
+    results: dict[str, Any] = {}
+    pictures: dict[str, list[tuple]] = {}
+    true_data = None
+    for method in args.methods:
+        if method == "softnerf_true":
+            if args.k1 != 0.0:
+                raise SystemExit(
+                    "softnerf_true needs --k1 0 (its images are the imported, undistorted frames)"
+                )
+            if true_data is None:
+                true_data = true_dataset(imported, capture, work / "true")
+            data, kind = true_data, "softnerf"
+        else:
+            data, kind = imported, method
+        with _timed(f"train {method}", times):
+            model = train(data, work / f"run_{method}", kind, args.preset, args.iters, args.threads)
+        with _timed(f"eval {method}", times):
+            metrics, pics = held_out_masks(model, data, capture)
+        metrics["train_seconds"] = times[f"train {method}"]
+        metrics["iterations"] = model.meta.get("iterations")
+        results[method] = metrics
+        pictures[method] = pics
+
+    if pictures:
+        picture_sheet(pictures, args.pictures / "heldout_masks.png")
+        shutil.copy(imported / "masks_preview.png", args.pictures / "input_masks.png")
+    print()
+    head = ("method", "mask MSE (exact)", "IoU % (exact)", "mask MSE (input)", "train s")
+    print(f"{head[0]:<16} {head[1]:>17} {head[2]:>14} {head[3]:>17} {head[4]:>8}")
+    for method, m in results.items():
+        mse_in = m["mask_mse_vs_input"] if method != "softnerf_true" else float("nan")
+        print(f"{method:<16} {m['mask_mse_vs_exact']:>17.5f} {m['mask_iou_vs_exact']:>14.1f} {mse_in:>17.5f} "
+              f"{m['train_seconds']:>8.0f}")  # fmt: skip
+    doc = {
+        "settings": vars(args)
+        | {"work": str(args.work), "out": str(args.out), "pictures": str(args.pictures)},
+        "times_s": times,
+        "import": import_report,
+        "held_out": results,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(doc, indent=2, default=str) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
