@@ -174,8 +174,8 @@ def test_render_command_draws_the_model_next_to_the_frame(reproduction, tiny_dat
     with Image.open(png) as im:
         assert im.size == (2 * 64 + 4, 64)
     with pytest.raises(SystemExit) as exc:
-        cli_main(["render", "--run", str(out / "runs" / "softnerf"), "--data", str(tiny_data), "--frame", "999",
-                  "--out", str(png)])  # fmt: skip
+        cli_main(["render", "--run", str(out / "runs" / "softnerf"), "--data", str(tiny_data),
+                  "--frame", "999", "--out", str(png)])  # fmt: skip
     assert exc.value.code == 1
 
 
@@ -267,14 +267,15 @@ def test_pick_evenly_spreads_over_the_split():
 
 def _results(metrics: dict[str, dict]) -> dict:
     budget = {"name": "x", "preset": "fast", "iters": 10, "eval_every": 5, "curve_resolution": 64,
-              "curve_points": 100, "final_resolution": 128, "final_views": 1, "final_points": 1000}  # fmt: skip
+              "curve_points": 100, "final_resolution": 128, "final_views": 1,
+              "final_points": 1000}  # fmt: skip
     machine = {"cpu": "CPU", "cores": 2, "torch": "t", "torch_threads": 1, "device": "cpu", "python": "3",
                "platform": "p"}  # fmt: skip
     dataset = {"path": "d", "train_configs": 3, "test_configs": 2, "train_images": 9, "views": 3, "width": 8,
                "height": 8}  # fmt: skip
     methods = {
-        m: {"metrics": v, "curve": [{"iter": 0, "seconds": 0.0, "completion_ratio_2cm": 96.0}], "iterations": 10,
-            "train_seconds": 2.0, "run": f"runs/{m}", "metrics_file": f"runs/{m}/m.json"}
+        m: {"metrics": v, "curve": [{"iter": 0, "seconds": 0.0, "completion_ratio_2cm": 96.0}],
+            "iterations": 10, "train_seconds": 2.0, "run": f"runs/{m}", "metrics_file": f"runs/{m}/m.json"}
         for m, v in metrics.items()
     }  # fmt: skip
     return {"command": "c", "started": "s", "finished": "f", "total_seconds": 3.0, "machine": machine,

@@ -35,7 +35,7 @@ class AnalyticTrunk:
     centreline (yaw and pitch bending, a pitch-curvature gradient, axial stretch), and the SDF of a
     tapered tube around it with flat end caps (max of a union of balls and the two end half-spaces)."""
 
-    L0, R0, R1, M = 0.195, 0.013, 0.005, 120
+    L0, R0, R1, M = 0.195, 0.013, 0.005, 80
     MIX = torch.tensor([[-1.0, 0, 1, 0], [0, 1.0, 0, -1], [1.0, -1, 1, -1], [1.0, 1, 1, 1]])
 
     def __init__(self) -> None:
@@ -108,6 +108,21 @@ class OracleModel:
         return {"mask": torch.as_tensor(hit, dtype=torch.float32)}
 
 
+@pytest.fixture(scope="module")
+def tiny_model():
+    """An untrained tiny SoftNeRF (its initial sphere) over the trunk's workspace; tests copy it."""
+    from softnerf.config import tiny
+    from softnerf.model import SelfModel
+
+    spec = TrunkSpec()
+    torch.manual_seed(0)
+    return SelfModel.create(tiny(), spec.workspace_box(), spec.cable_length_range, spec.cable_names, "cpu")
+
+
+def _copy(model):
+    return type(model).from_checkpoint(model.checkpoint(), device="cpu")
+
+
 # ----------------------------------------------------------------------------------------- planning
 def test_plan_score_definition():
     # 3 body points, the tip, then 2 points beyond the tip; w = 10
@@ -169,13 +184,9 @@ def test_plan_bad_inputs_have_clear_messages():
         PlanConfig(points=1)
 
 
-def test_plan_refines_through_a_selfmodel_gradient():
-    from softnerf.config import tiny
-    from softnerf.model import SelfModel
-
+def test_plan_refines_through_a_selfmodel_gradient(tiny_model):
     spec = TrunkSpec()
-    torch.manual_seed(0)
-    model = SelfModel.create(tiny(), spec.workspace_box(), spec.cable_length_range, device="cpu")
+    model = tiny_model
     target = simulate_shape(spec, spec.cable_length_range.mean(axis=1)).centerline
     result = plan(model, target, PlanConfig(samples=64, rounds=2, refine_steps=5, refine_lr=0.05))
     assert result.refined["steps"] == 5
@@ -298,18 +309,19 @@ def test_detection_reference_errors(trunk_data):
         dmg.detect(model, trunk_data["fresh"], reference=0.01, measure="area")
 
 
-def test_recovery_writes_curve_and_model_and_keeps_the_original(trunk_data, tmp_path):
+def test_recovery_writes_curve_and_model_and_keeps_the_original(trunk_data, tiny_model, tmp_path):
     from softnerf.config import tiny
     from softnerf.model import SelfModel
 
-    intact = trunk_data["intact"]
-    torch.manual_seed(0)
-    model = SelfModel.create(tiny(), intact.scene_box, intact.cable_length_range, intact.cable_names, "cpu")
+    model = _copy(tiny_model)
     before = {k: v.clone() for k, v in model.net.state_dict().items()}
     out = tmp_path / "recovered"
+    config = tiny()
+    config.train.error_guide = False  # no error maps to render: this test is about the files
     result = dmg.recover(
         model, trunk_data["damaged"], out, iters=4, eval_every=2, eval_views=1, eval_max_configs=1,
-        mesh_configs=0, reference=0.01, device="cpu", progress=False,
+        reference_views=1, downsample=10, mesh_configs=0, reference=0.01, config=config, device="cpu",
+        progress=False,
     )  # fmt: skip
     assert [row["iter"] for row in result.curve] == [0, 2, 4]
     assert (out / "curve.png").is_file() and (out / "recovery.json").is_file()
@@ -325,17 +337,13 @@ def test_recovery_writes_curve_and_model_and_keeps_the_original(trunk_data, tmp_
 
 
 # ----------------------------------------------------------------------------------------- CLI
-def test_cli_plan_and_damage_detect(trunk_data, tmp_path, capsys):
+def test_cli_plan_and_damage_detect(trunk_data, tiny_model, tmp_path, capsys):
     from softnerf.cli import main
-    from softnerf.config import tiny
-    from softnerf.model import SelfModel
 
     intact = trunk_data["intact"]
-    torch.manual_seed(0)
-    model = SelfModel.create(tiny(), intact.scene_box, intact.cable_length_range, intact.cable_names, "cpu")
     run = tmp_path / "run"
     run.mkdir()
-    model.save(run / "model.pt")
+    tiny_model.save(run / "model.pt")
     spec = TrunkSpec.load(intact.root / "robot.json")
     target = simulate_shape(spec, spec.cable_length_range.mean(axis=1)).centerline
     np.save(tmp_path / "target.npy", target)
@@ -359,7 +367,8 @@ def test_cli_plan_and_damage_detect(trunk_data, tmp_path, capsys):
 
     main([
         "damage", "detect", "--run", str(run), "--data", str(trunk_data["damaged"].root), "--reference",
-        str(intact.root), "--views", "1", "--mesh-configs", "0", "--no-progress", "--device", "cpu",
+        str(intact.root), "--views", "1", "--downsample", "10", "--mesh-configs", "0", "--no-progress",
+        "--device", "cpu",
         "--out", str(tmp_path / "detect.json"),
     ])  # fmt: skip
     assert "ratio" in capsys.readouterr().out

@@ -19,7 +19,7 @@ def tiny_data(tmp_path_factory):
     return root
 
 
-def _cfg(iters=300):
+def _cfg(iters=400):
     cfg = tiny()
     cfg.train.iters = iters
     return cfg
@@ -29,6 +29,11 @@ def _mask_iou(model, dataset, frame):
     pred = model.render(frame.camera, frame.cable_lengths)["mask"] > 0.5
     gt = dataset.load_mask(frame)
     return (pred & gt).sum() / max((pred | gt).sum(), 1)
+
+
+def _mask_mse(model, dataset, frame):
+    pred = model.render(frame.camera, frame.cable_lengths)["mask"]
+    return float(((pred - dataset.load_mask(frame)) ** 2).mean())
 
 
 def test_tiny_training_learns_the_silhouettes(tiny_data, tmp_path):
@@ -41,9 +46,10 @@ def test_tiny_training_learns_the_silhouettes(tiny_data, tmp_path):
     model = train_run(tiny_data, tmp_path / "run", cfg, device="cpu", progress=False)
     with open(tmp_path / "run" / "log.csv") as fh:
         rows = list(csv.DictReader(fh))
-    first = np.mean([float(r["mask"]) for r in rows[:3]])
-    last = np.mean([float(r["mask"]) for r in rows[-3:]])
-    assert last < 0.6 * first, (first, last)
+    assert int(rows[-1]["iter"]) == cfg.train.iters
+    mse_before = _mask_mse(before, dataset, frame)
+    mse_after = _mask_mse(model, dataset, frame)
+    assert mse_after < 0.6 * mse_before, (mse_before, mse_after)
     iou_after = _mask_iou(model, dataset, frame)
     assert iou_after > max(0.3, iou_before + 0.1), (iou_before, iou_after)
     # its mesh overlaps the ground truth: most predicted vertices lie near the true surface

@@ -273,6 +273,28 @@ def denormals_kept() -> Iterator[None]:
         torch.set_flush_denormal(True)
 
 
+class FlushedQueries:
+    """A model whose `mesh` and `render` run with denormals flushed (fast network queries) while the
+    code around them (the metrics of `evaluate`) runs inside `denormals_kept`."""
+
+    def __init__(self, model: Any):
+        self.model = model
+
+    def mesh(self, cable_lengths: Any, resolution: int = 256) -> Any:
+        torch.set_flush_denormal(True)
+        try:
+            return self.model.mesh(cable_lengths, resolution=resolution)
+        finally:
+            torch.set_flush_denormal(False)
+
+    def render(self, camera: Any, cable_lengths: Any) -> dict[str, np.ndarray]:
+        torch.set_flush_denormal(True)
+        try:
+            return self.model.render(camera, cable_lengths)
+        finally:
+            torch.set_flush_denormal(False)
+
+
 def _strict(value: float) -> float | None:
     return float(value) if math.isfinite(value) else None
 
@@ -318,24 +340,23 @@ class CurveRecorder:
 
     def measure(self, model: Any) -> tuple[dict[str, float], int]:
         """Mean mesh metrics over the curve configurations and the number of empty predictions."""
+        preds = {c: model.mesh(np.asarray(self.lengths[c]), resolution=self.resolution) for c in self.configs}
         per_config: dict[str, dict[str, float]] = {}
         failed = 0
-        for c in self.configs:
-            pred = model.mesh(np.asarray(self.lengths[c]), resolution=self.resolution)
-            if pred is None or len(pred.faces) == 0 or not float(pred.area) > 0:
-                per_config[str(c)] = failed_mesh_metrics()
-                failed += 1
-            else:
-                per_config[str(c)] = point_metrics(
-                    sample_surface(pred, self.n_points, seed=0), self.gt_points[c]
-                )
+        with denormals_kept():
+            for c, pred in preds.items():
+                if pred is None or len(pred.faces) == 0 or not float(pred.area) > 0:
+                    per_config[str(c)] = failed_mesh_metrics()
+                    failed += 1
+                else:
+                    pred_points = sample_surface(pred, self.n_points, seed=0)
+                    per_config[str(c)] = point_metrics(pred_points, self.gt_points[c])
         return mean_metrics(per_config), failed
 
     def record(self, iteration: int, model: Any, step_seconds: float) -> dict[str, Any]:
         t = time.perf_counter()
         seconds = 0.0 if self._t0 is None else t - self._t0 - self.eval_seconds
-        with denormals_kept():
-            mean, failed = self.measure(model)
+        mean, failed = self.measure(model)
         point = {
             "iter": int(iteration),
             "seconds": round(max(0.0, seconds), 3),
@@ -427,7 +448,7 @@ def train_method(
     t2 = time.perf_counter()
     with denormals_kept():
         result = evaluate(
-            model,
+            FlushedQueries(model),
             dataset,
             split="test",
             resolution=plan.final_resolution,

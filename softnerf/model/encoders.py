@@ -71,23 +71,22 @@ class HashGrid(nn.Module):
         base = torch.floor(scaled).detach()
         frac = scaled - base
         base = base.long()
-        # keep only the active levels' buffers for the gather
-        res1 = (self.resolutions[:active].long() + 1)[None, :]
-        dense = self.dense[None, :active]
-        sizes = self.sizes[None, :active]
-        offsets = self.offsets[None, :active]
-        bits = self.corner_bits  # (8, 3)
-        corner = base[None] + bits[:, None, None, :]  # (8, N, L, 3)
+        res1 = (self.resolutions[:active].long() + 1)[None, :, None]
+        corner = base[:, :, None, :] + self.corner_bits[None, None]  # (N, L, 8, 3)
         cx, cy, cz = corner.unbind(-1)
-        dense_index = cx + cy * res1 + cz * res1 * res1
+        dense_index = cx + (cy + cz * res1) * res1
         hashed = (cx * _PRIMES[0]) ^ (cy * _PRIMES[1]) ^ (cz * _PRIMES[2])
-        index = torch.remainder(torch.where(dense, dense_index, hashed), sizes) + offsets
-        # trilinear weights as a product of three factors (not .prod(-1): its backward is slow)
-        f = frac[None]  # (1, N, L, 3)
-        b = bits[:, None, None, :].to(x.dtype)
-        w3 = b * f + (1.0 - b) * (1.0 - f)
-        weight = w3[..., 0] * w3[..., 1] * w3[..., 2]  # (8, N, L)
-        out = (weight[..., None] * self.table[index]).sum(dim=0)  # one gather for all corners
+        index = torch.where(self.dense[None, :active, None], dense_index, hashed)
+        index = torch.remainder(index, self.sizes[None, :active, None]) + self.offsets[None, :active, None]
+        # trilinear weights as outer products of the per-axis factors (not .prod(-1): its backward is
+        # slow); corner c = 4 z + 2 y + x, the order of corner_bits
+        fx, fy, fz = frac.unbind(-1)
+        wx = torch.stack([1.0 - fx, fx], dim=-1)
+        wy = torch.stack([1.0 - fy, fy], dim=-1)
+        wz = torch.stack([1.0 - fz, fz], dim=-1)
+        weight = wz[..., :, None, None] * wy[..., None, :, None] * wx[..., None, None, :]
+        weight = weight.reshape(*fx.shape, 8)
+        out = torch.matmul(weight.unsqueeze(-2), self.table[index]).squeeze(-2)  # (N, L, F)
         out = out * self.level_mask[None, :active, None]
         if active < self.cfg.n_levels:
             pad = x.new_zeros(x.shape[0], self.cfg.n_levels - active, self.cfg.features_per_level)

@@ -621,6 +621,7 @@ def recover(
     lr_scale: float = 1.0,
     eval_views: int | None = 4,
     eval_max_configs: int | None = 16,
+    reference_views: int | None = 4,
     mesh_configs: int = 2,
     mesh_resolution: int = 96,
     reference: float | None = None,
@@ -645,6 +646,8 @@ def recover(
         config: training config (default: the model's own, see `recovery_config`).
         lr_scale: scales both learning rates of the config.
         eval_views, eval_max_configs: held-out images per configuration and configurations evaluated.
+        reference_views: images per training configuration (of at most 64) on which the recovered
+            model's own error is measured and stored as its detection reference.
         mesh_configs: held-out configurations with ground-truth meshes for the 3D metrics (0: none).
         mesh_resolution: grid points per axis of those meshes.
         reference: the error to plot as the model's original error (e.g. `DetectionReport.reference_error`).
@@ -697,7 +700,9 @@ def recover(
         evaluate_now()
     recovered = trainer.model
     recovered.meta = dict(recovered.meta)
-    store_reference(recovered, data, "train", 8, 64, measure, downsample, command_mapping="none")
+    store_reference(
+        recovered, data, "train", reference_views, 64, measure, downsample, command_mapping="none"
+    )
     recovered.meta["detection_reference"]["data"] = str(dataset.root)
     recovered.meta["recovery"] = {
         "data": str(dataset.root),
