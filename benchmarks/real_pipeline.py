@@ -92,8 +92,24 @@ def train(data: Path, out: Path, method: str, preset: str, iters: int | None, th
     return train_run(data, out, cfg, device="auto", progress=False)
 
 
-def held_out_masks(model: Any, data: Path, capture: Path) -> tuple[dict[str, float], list[tuple]]:
-    """Mask metrics of `model` on the test frames of `data`: against the exact masks and the dataset's."""
+def scaled_camera(camera: Any, factor: int) -> Any:
+    """The camera at 1/factor resolution whose pixel centres are the full-resolution pixel centres
+    (factor * i + factor // 2), so that mask[factor // 2 :: factor, factor // 2 :: factor] is its truth."""
+    from softnerf.data import Camera
+
+    if factor == 1:
+        return camera
+    return Camera(
+        c2w=camera.c2w, fx=camera.fx / factor, fy=camera.fy / factor, cx=(camera.cx - 0.5) / factor,
+        cy=(camera.cy - 0.5) / factor, width=camera.width // factor, height=camera.height // factor,
+    )  # fmt: skip
+
+
+def held_out_masks(
+    model: Any, data: Path, capture: Path, factor: int
+) -> tuple[dict[str, float], list[tuple]]:
+    """Mask metrics of `model` on the test frames of `data` at 1/factor resolution: against the exact
+    masks and against the dataset's own (input) masks."""
     from softnerf.data import load_dataset
     from softnerf.data.capture import load_capture_truth
     from softnerf.eval.metrics import mask_metrics
@@ -101,14 +117,19 @@ def held_out_masks(model: Any, data: Path, capture: Path) -> tuple[dict[str, flo
     ds = load_dataset(data)
     truth = load_capture_truth(capture)
     exact, given, pictures = [], [], []
+    sub = (slice(factor // 2, None, factor), slice(factor // 2, None, factor))
     for c in ds.configs("test"):
         info = ds.config_info(c)
         for frame, index in zip(ds.frames_of(c), info["frames"]):
-            pred = np.clip(model.render(frame.camera, frame.cable_lengths, with_rgb=False)["mask"], 0, 1)
-            true_mask = truth.mask(info["name"], int(index))
+            cam = scaled_camera(frame.camera, factor)
+            pred = np.clip(model.render(cam, frame.cable_lengths, with_rgb=False)["mask"], 0, 1)
+            true_mask = truth.mask(info["name"], int(index))[sub][: cam.height, : cam.width]
+            input_mask = ds.load_mask(frame)[sub][: cam.height, : cam.width]
             exact.append(mask_metrics(pred, true_mask))
-            given.append(mask_metrics(pred, ds.load_mask(frame)))
-            pictures.append((ds.load_image(frame), ds.load_mask(frame), pred, true_mask))
+            given.append(mask_metrics(pred, input_mask))
+            pictures.append(
+                (ds.load_image(frame)[sub][: cam.height, : cam.width], input_mask, pred, true_mask)
+            )
     mean = lambda rows, k: float(np.mean([r[k] for r in rows]))  # noqa: E731
     return {
         "mask_mse_vs_exact": mean(exact, "mask_mse"),
@@ -116,6 +137,7 @@ def held_out_masks(model: Any, data: Path, capture: Path) -> tuple[dict[str, flo
         "mask_mse_vs_input": mean(given, "mask_mse"),
         "mask_iou_vs_input": mean(given, "mask_iou"),
         "views": len(exact),
+        "resolution": [cam.width, cam.height],
     }, pictures
 
 
@@ -161,6 +183,7 @@ def main() -> None:
     ap.add_argument("--preset", default="fast")
     ap.add_argument("--iters", type=int, default=None, help="training iterations (default: the preset's)")
     ap.add_argument("--methods", nargs="*", default=["softnerf", "trbst", "softnerf_true"])
+    ap.add_argument("--eval-scale", type=int, default=4, help="render held-out masks at 1/N resolution")
     ap.add_argument("--first-octave", type=int, default=-1, help="SIFT first octave (0 = faster)")
     ap.add_argument("--threads", type=int, default=1, help="CPU threads for SfM and training")
     ap.add_argument("--seed", type=int, default=0)
@@ -247,7 +270,7 @@ def main() -> None:
         with _timed(f"train {method}", times):
             model = train(data, work / f"run_{method}", kind, args.preset, args.iters, args.threads)
         with _timed(f"eval {method}", times):
-            metrics, pics = held_out_masks(model, data, capture)
+            metrics, pics = held_out_masks(model, data, capture, args.eval_scale)
         metrics["train_seconds"] = times[f"train {method}"]
         metrics["iterations"] = model.meta.get("iterations")
         results[method] = metrics

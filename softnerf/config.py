@@ -176,7 +176,7 @@ def fast() -> Config:
         n_error_rays=32,  # the robot covers ~1.5% of a 200 px image: half the rays from the error PDF
         coarse_iters=100,
         error_refresh_every=200,
-        error_refresh_images=1024,
+        error_refresh_images=256,
         start_levels=2,
         level_every=250,
         cos_anneal_iters=1000,

@@ -233,8 +233,12 @@ def comparisons(results: Mapping[str, Any]) -> list[str]:
         for key in ("accuracy_cm", "completeness_cm", "completion_ratio_2cm"):
             v = ours.get(key)
             met = _better(key, v, goal[key]) in ("better", "equal")
-            gap = "" if v is None or not math.isfinite(float(v)) else f", off by {float(v) - goal[key]:+.3f}"
-            name = next(h for k, h, _ in TABLE_COLUMNS if k == key).split(" ↓")[0].split(" ↑")[0]
+            gap = (
+                ""
+                if v is None or not math.isfinite(float(v))
+                else f", difference {float(v) - goal[key]:+.3f}"
+            )
+            name = next(h for k, h, _ in TABLE_COLUMNS if k == key).split(" (")[0]
             parts.append(f"{name} {format_value(v)} vs {goal[key]:.3f} ({'met' if met else 'not met'}{gap})")
         out.append("- Goal (SoftNeRF at least the paper's SoftNeRF numbers): " + "; ".join(parts) + ".")
     return out

@@ -194,7 +194,7 @@ class SelfModel:
     ) -> dict[str, torch.Tensor]:
         """Render the given pixels (N, 2) = (column, row), possibly fractional."""
         dev = self.device
-        c2w = torch.as_tensor(np.asarray(camera.c2w), dtype=torch.float32, device=dev)
+        c2w = torch.tensor(np.array(camera.c2w), dtype=torch.float32, device=dev)
         K = torch.tensor([camera.fx, camera.fy, camera.cx, camera.cy], dtype=torch.float32, device=dev)
         n = pixels.shape[0]
         with torch.no_grad():

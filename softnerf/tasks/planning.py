@@ -3,14 +3,16 @@
 Given a target shape as points along its centreline, find the cable lengths whose predicted body holds
 those points. No kinematic model and no task-specific training: only `model.sdf(points, cables)`.
 
-The score of a cable-length set c, over the K target points p_i (metres):
+The score of a cable-length set c, over the K target points p_1..p_K (metres; p_K is the tip):
 
-    score(c) = 1/K sum_i phi(sdf_c(p_i)),   phi(s) = s (s <= 0),  w s (s > 0),  w = outside_weight = 10
+    score(c) = 1/K [ sum_{i<K} phi(sdf_c(p_i))  +  w |sdf_c(p_K)|  +  w sum_j max(-sdf_c(q_j), 0) ]
+    phi(s) = s (s <= 0),  w s (s > 0),  w = outside_weight = 10
 
-plus, for the J points q_j just beyond the tip (along the last centreline direction, at
-tip_clearance * j / J), w * max(-sdf_c(q_j), 0) / K: the body should end at the target's tip. Without
-them the score pays a plan whose body runs past the tip (a longer or less compressed trunk), since the
-tip point then lies deeper inside.
+The body points should be inside; the tip point, the centre of the tip face, on the surface; the J
+points q_j past the tip (along the last centreline direction, at tip_clearance * j / J) outside. Without
+the last two terms the score pays a plan whose body runs past the tip (a longer or less compressed
+trunk, or one that bends away just after it), since the tip point then lies deeper inside: on an
+analytic stand-in this bias was 0.5-15 mm of tip error; with them, under 0.1 mm.
 
 Why not the paper's plain sum of SDF? At a good plan every point is inside the body, and then the score
 *is* the sum of SDF (divided by K). But with the plain sum a plan may leave some points outside (each
@@ -23,9 +25,11 @@ part is what pins the plan: a tube's SDF over a cross-section is lowest on its a
 linearly with the offset, so the plain sum is smallest when the predicted axis runs through the points.
 
 The search (the paper's, batched: one `model.sdf(points, (samples, C))` call per round):
-  round 0: `samples` cable-length sets drawn uniformly within the model's range, keep the best;
-  round k: `samples` perturbations of the best, Gaussian, sigma_k = init_sigma * sigma_decay^(k-1) of
-           each cable's range, clipped to the range; keep the best (the best so far is kept too);
+  round 0: `samples` cable-length sets drawn uniformly within the model's range;
+  round k: `samples` Gaussian perturbations of the best `elites` sets so far (the paper keeps the single
+           best; a few elites keep the search out of the first basin it finds: on the stand-in, 1 of 8
+           targets failed with 1 elite, none of 12 with 8), sigma_k = init_sigma * sigma_decay^(k-1) of
+           each cable's range, clipped to the range; the elites themselves stay in;
   stop at `rounds`, when sigma_k < min_sigma, when the best score is below `threshold` (metres; none by
   default, since the score of a perfect plan, minus the mean depth of the centreline, depends on the
   robot's radii), or after `time_budget` seconds.
