@@ -49,8 +49,9 @@ def main() -> None:
     parser.add_argument(
         "--threshold", type=float, default=None, help="default: the module's DEFAULT_THRESHOLD"
     )
-    parser.add_argument("--detect-views", type=int, default=8, help="views per configuration for detection")
-    parser.add_argument("--max-configs", type=int, default=None, help="configurations used for detection")
+    parser.add_argument("--detect-views", type=int, default=4, help="views per configuration for detection")
+    parser.add_argument("--max-configs", type=int, default=32, help="configurations used for detection")
+    parser.add_argument("--downsample", type=int, default=None, help="N of the point measure (default: auto)")
     parser.add_argument("--mesh-configs", type=int, default=3)
     parser.add_argument("--mesh-resolution", type=int, default=128)
     parser.add_argument("--seed", type=int, default=1, help="seed of the new datasets")
@@ -61,7 +62,7 @@ def main() -> None:
 
     from softnerf.config import preset
     from softnerf.data import simulate_dataset
-    from softnerf.tasks.damage import DEFAULT_THRESHOLD, _finite, run_scenario, scenario_markdown
+    from softnerf.tasks.damage import DEFAULT_THRESHOLD, finite_json, run_scenario, scenario_markdown
     from softnerf.train.trainer import train_run
     from softnerf.utils import atomic_write_text
 
@@ -94,6 +95,7 @@ def main() -> None:
     report = run_scenario(
         run, data, args.work / "scenario", damage=args.damage, iters=args.iters, eval_every=args.eval_every,
         threshold=threshold, views=args.detect_views, max_configs=args.max_configs, seed=args.seed,
+        downsample=args.downsample,
         mesh_configs=args.mesh_configs, mesh_resolution=args.mesh_resolution, device=args.device,
         progress=progress,
     )  # fmt: skip
@@ -108,7 +110,7 @@ def main() -> None:
         "report": report,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(args.out, json.dumps(_finite(record), indent=2))
+    atomic_write_text(args.out, json.dumps(finite_json(record), indent=2))
     md = scenario_markdown(report)
     atomic_write_text(args.out.with_suffix(".md"), md)
     print(md)

@@ -61,8 +61,8 @@ def main() -> None:
     from softnerf.data import load_dataset
     from softnerf.model import SelfModel
     from softnerf.robot import TrunkSpec
-    from softnerf.tasks.damage import _finite
-    from softnerf.tasks.planning import PlanConfig, plan_and_check, plot_plan
+    from softnerf.tasks.damage import finite_json
+    from softnerf.tasks.planning import PlanConfig, beyond_tip_points, plan_and_check, plan_score, plot_plan
     from softnerf.utils import atomic_write_text
 
     if args.threads > 0:
@@ -82,10 +82,19 @@ def main() -> None:
     )
     rows = []
     details = {}
-    print(f"{'config':>6} {'tip mm':>8} {'mean mm':>8} {'max mm':>8} {'sampling tip':>12} {'s':>6} inside")
+    print(
+        f"{'config':>6} {'tip mm':>8} {'mean mm':>8} {'max mm':>8} {'sampling tip':>12} {'s':>6} "
+        "inside score<=truth's"
+    )
     for config, cables, target in targets(dataset, args.split, args.configs, spec):
         t0 = time.perf_counter()
         result, report = plan_and_check(model, target, spec, cfg)
+        # the model's score of the true cable lengths: a plan scoring worse means the search failed,
+        # one scoring better while far off means the model is wrong there
+        query = np.concatenate(
+            [result.points, beyond_tip_points(result.points, cfg.tip_clearance, cfg.tip_points)]
+        )
+        true_score = float(plan_score(model.sdf(query, cables), cfg.outside_weight, cfg.tip_points))
         row = {
             "config": config,
             "tip_error_mm": report["tip_error_mm"],
@@ -93,7 +102,12 @@ def main() -> None:
             "max_centerline_error_mm": report["max_centerline_error_mm"],
             "sampling_tip_error_mm": report["sampling_check"]["tip_error_mm"],
             "seconds": result.seconds,
+            "sampling_seconds": result.sampling["seconds"],
+            "refine_seconds": result.refined.get("seconds", 0.0),
             "seconds_with_check": time.perf_counter() - t0,
+            "score": result.score,
+            "true_cables_score": true_score,
+            "search_found_at_least_the_truth": result.score <= true_score + 1e-6,
             "sdf_sum": result.sdf_sum,
             "all_points_inside": result.inside,
             "planned_cables": result.cable_lengths.tolist(),
@@ -104,7 +118,7 @@ def main() -> None:
         print(
             f"{config:>6} {row['tip_error_mm']:>8.2f} {row['mean_centerline_error_mm']:>8.2f} "
             f"{row['max_centerline_error_mm']:>8.2f} {row['sampling_tip_error_mm']:>12.2f} "
-            f"{row['seconds']:>6.1f} {row['all_points_inside']}"
+            f"{row['seconds']:>6.1f} {row['all_points_inside']!s:>6} {row['search_found_at_least_the_truth']}"
         )
     if not rows:
         raise SystemExit(f"{args.data}: no configurations in split {args.split!r}")
@@ -117,6 +131,9 @@ def main() -> None:
         "median_sampling_tip_error_mm": float(np.median([r["sampling_tip_error_mm"] for r in rows])),
         "median_mean_centerline_error_mm": float(np.median([r["mean_centerline_error_mm"] for r in rows])),
         "median_seconds": float(np.median(secs)),
+        "median_sampling_seconds": float(np.median([r["sampling_seconds"] for r in rows])),
+        "median_refine_seconds": float(np.median([r["refine_seconds"] for r in rows])),
+        "search_at_least_truth_share": float(np.mean([r["search_found_at_least_the_truth"] for r in rows])),
         "max_seconds": float(secs.max()),
         "goal_median_tip_below_5mm": bool(np.median(tips) < 5.0),
         "goal_below_10s_per_plan": bool(np.median(secs) < 10.0),
@@ -148,7 +165,7 @@ def main() -> None:
         "rows": rows,
         "figures": figures,
     }
-    atomic_write_text(args.out, json.dumps(_finite(record), indent=2))
+    atomic_write_text(args.out, json.dumps(finite_json(record), indent=2))
     md = [
         "# Planning benchmark",
         "",
@@ -164,10 +181,14 @@ def main() -> None:
         f"{summary['median_seconds']:.1f} | {summary['max_seconds']:.1f} |",
         "",
         f"Goals: median tip < 5 mm: {summary['goal_median_tip_below_5mm']}; < 10 s per plan: "
-        f"{summary['goal_below_10s_per_plan']}. Pictures: {figures['best']}, {figures['worst']}.",
+        f"{summary['goal_below_10s_per_plan']} (sampling {summary['median_sampling_seconds']:.1f} s + "
+        f"refinement {summary['median_refine_seconds']:.1f} s). Plans scoring at least as well as the true "
+        f"cable lengths under the model (else the search, not the model, failed): "
+        f"{100 * summary['search_at_least_truth_share']:.0f} %. "
+        f"Pictures: {figures['best']}, {figures['worst']}.",
     ]
     atomic_write_text(args.out.with_suffix(".md"), "\n".join(md) + "\n")
-    print("\n".join(md[4:7]))
+    print("\n".join(md[4:]))
     print(f"wrote {args.out} and {args.out.with_suffix('.md')}")
 
 

@@ -397,21 +397,55 @@ def test_import_dataset_format_and_world_frame(capture: Path, imported: Path) ->
         assert np.all(in_ds >= ds.scene_box[0]) and np.all(in_ds <= ds.scene_box[1])
 
 
-def test_reimport_colmap_model_with_metric_scale(capture: Path, imported: Path, tmp_path: Path) -> None:
-    from softnerf.data.capture import load_capture_truth, pose_errors
+def _photo_folders(ds, root: Path) -> Path:
+    """The dataset's images as photo folders <name>/<video frame:06d>.png (the COLMAP model's names)."""
+    for c in ds.configs():
+        info = ds.config_info(c)
+        (root / info["name"]).mkdir(parents=True)
+        for frame, index in zip(ds.frames_of(c), info["frames"]):
+            shutil.copy(frame.image_path, root / info["name"] / f"{index:06d}.png")
+    return root
+
+
+def _errors_by_file(ds, truth) -> tuple[np.ndarray, np.ndarray, float]:
+    """Rotation errors (deg), position errors (m) and scale (m per dataset unit) after a similarity
+    alignment, for a dataset made from photo folders named by video frame."""
+    from softnerf.data.capture import umeyama
+
+    est, true = [], []
+    for c in ds.configs():
+        info = ds.config_info(c)
+        for frame, file in zip(ds.frames_of(c), info["files"]):
+            est.append(frame.camera.c2w)
+            true.append(truth.camera(info["name"], int(Path(file).stem)).c2w)
+    est, true = np.array(est), np.array(true)
+    s, rot, t = umeyama(est[:, :3, 3], true[:, :3, 3])
+    pos = np.linalg.norm(s * est[:, :3, 3] @ rot.T + t - true[:, :3, 3], axis=1)
+    rel = np.einsum("nji,njk->nik", true[:, :3, :3], rot @ est[:, :3, :3])
+    ang = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)))
+    return ang, pos, s
+
+
+def test_reimport_photos_with_colmap_model_and_metric_scale(
+    capture: Path, imported: Path, tmp_path: Path
+) -> None:
+    from softnerf.data.capture import load_capture_truth
     from softnerf.data.real.importer import import_capture
 
     truth = load_capture_truth(capture)
+    first = load_dataset(imported)
+    photos = _photo_folders(first, tmp_path / "photos")
     verts = np.asarray(trimesh.load(truth.mesh_path("c001")).vertices)
     length = point_set_diameter(verts)  # the robot's largest dimension, metres
     opts = _options(colmap_model=imported / "colmap", scale=length, scale_config="c001")
-    out = import_capture(tmp_path / "metric", capture / "cables.csv", capture / "videos", opts, log=None)
-    ds, first = load_dataset(out), load_dataset(imported)
+    out = import_capture(tmp_path / "metric", capture / "cables.csv", photos, opts, log=None)
+    ds = load_dataset(out)
     assert ds.meta["import"]["normalization"]["metric"] is True
-    err = pose_errors(ds, truth)
-    assert err.scale == pytest.approx(1.0, rel=0.05)  # dataset units are metres
-    assert err.rotation_deg.max() < 1.0
-    # Same poses as the SfM import, only scaled: relative camera distances agree.
+    assert len(ds.frames) == ACTUATIONS * KEPT
+    ang, pos, scale = _errors_by_file(ds, truth)
+    assert scale == pytest.approx(1.0, rel=0.05)  # dataset units are metres
+    assert ang.max() < 1.0
+    # The same poses as the SfM import, only scaled: relative camera distances agree.
     a = np.array([f.camera.c2w[:3, 3] for f in ds.frames])
     b = np.array([f.camera.c2w[:3, 3] for f in first.frames])
     da, db = np.linalg.norm(a - a[0], axis=1), np.linalg.norm(b - b[0], axis=1)
@@ -419,7 +453,7 @@ def test_reimport_colmap_model_with_metric_scale(capture: Path, imported: Path, 
 
 
 def test_import_nerfstudio_transforms(capture: Path, imported: Path, tmp_path: Path) -> None:
-    from softnerf.data.capture import load_capture_truth, umeyama
+    from softnerf.data.capture import load_capture_truth
     from softnerf.data.real.importer import import_capture
 
     truth = load_capture_truth(capture)
@@ -446,18 +480,9 @@ def test_import_nerfstudio_transforms(capture: Path, imported: Path, tmp_path: P
         _options(transforms=root / "transforms.json"),
         log=None,
     )
-    ds = load_dataset(out)
-    est, true = [], []
-    for c in ds.configs():
-        info = ds.config_info(c)
-        for frame, file in zip(ds.frames_of(c), info["files"]):
-            est.append(frame.camera.c2w)
-            true.append(truth.camera(info["name"], int(Path(file).stem)).c2w)
-    est, true = np.array(est), np.array(true)
-    assert len(est) == ACTUATIONS * KEPT
-    s, rot, t = umeyama(est[:, :3, 3], true[:, :3, 3])
-    np.testing.assert_allclose(s * est[:, :3, 3] @ rot.T + t, true[:, :3, 3], atol=1e-9)
-    np.testing.assert_allclose(np.einsum("ij,njk->nik", rot, est[:, :3, :3]), true[:, :3, :3], atol=1e-9)
+    ang, pos, scale = _errors_by_file(load_dataset(out), truth)
+    assert len(ang) == ACTUATIONS * KEPT
+    assert ang.max() < 1e-5 and pos.max() < 1e-9  # the given poses, up to the normalisation
 
 
 # ---------------------------------------------------------------- bad input

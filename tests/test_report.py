@@ -157,7 +157,8 @@ def test_resume_reuses_finished_runs_and_a_full_folder_is_refused(reproduction, 
     out = Path(shutil.copytree(out, tmp_path / "copy"))
     with pytest.raises(FileExistsError, match="--resume"):
         reproduce(tiny_data, out, budget="tiny", progress=False)
-    again = reproduce(tiny_data, out, budget="tiny", progress=False, resume=True, command="again")
+    # The thread count cannot change a result: a resume with another one reuses the runs.
+    again = reproduce(tiny_data, out, budget="tiny", progress=False, resume=True, threads=2, command="again")
     assert again["resumed"]
     for method in METHODS:
         assert again["methods"][method]["metrics"] == results["methods"][method]["metrics"]

@@ -77,9 +77,9 @@ class AnalyticTrunk:
 
 class OracleModel:
     """A stand-in self-model of a simulated trunk: masks ray-cast from the simulator's own surface with
-    the radius scaled by `radius_scale` (1.2: a model whose error is a 20 % too thick body)."""
+    the radius scaled by `radius_scale` (1.1: a model whose error is a 10 % too thick body)."""
 
-    def __init__(self, spec: TrunkSpec, radius_scale: float = 1.2, meta: dict | None = None) -> None:
+    def __init__(self, spec: TrunkSpec, radius_scale: float = 1.1, meta: dict | None = None) -> None:
         self.spec = spec
         self.radius_scale = radius_scale
         self.cable_length_range = spec.cable_length_range
@@ -271,7 +271,7 @@ def test_mask_measures_are_exact_on_a_known_mask():
     assert np.allclose(dmg.downsample_mask(mask, 5), [1, 0.2, 0, 0, 0, 0])  # blocks of 5: 2 x 3
     pix = dmg.grid_pixels(10, 12, 4).numpy()
     assert pix[:, 0].tolist() == [2, 6, 10] * 2 and pix[:, 1].tolist() == [2] * 3 + [6] * 3
-    assert dmg.measure_n("point", type("C", (), {"height": 200, "width": 300})(), None, None) == 4
+    assert dmg.measure_n("point", type("C", (), {"height": 200, "width": 300})(), None, None) == 8
     lo = np.array([[0.148, 0.172]] * 4)
     model_range = np.array([[0.183, 0.207]] * 4)
     assert np.allclose(dmg.map_cable_lengths(np.full(4, 0.160), lo, model_range), 0.195)
@@ -279,12 +279,12 @@ def test_mask_measures_are_exact_on_a_known_mask():
 
 
 def test_detection_flags_the_damaged_robot_not_fresh_intact_data(trunk_data):
-    model = OracleModel(TrunkSpec(), radius_scale=1.2)
+    model = OracleModel(TrunkSpec(), radius_scale=1.1)
     fresh = dmg.detect(model, trunk_data["fresh"], reference=trunk_data["intact"], views=4)
     damaged = dmg.detect(model, trunk_data["damaged"], reference=trunk_data["intact"], views=4)
     assert fresh.reference_error == pytest.approx(damaged.reference_error)
-    assert fresh.reference_error > 0.001  # the stand-in's own error: a 20 % too thick body
-    assert not fresh.damaged and fresh.ratio < 1.3
+    assert fresh.reference_error > 0.002  # the stand-in's own error: a 10 % too thick body
+    assert not fresh.damaged and fresh.ratio < 1.25
     assert damaged.damaged and damaged.ratio > 1.8
     assert damaged.frames == 24 and damaged.configs == 6
     assert "DAMAGE DETECTED" in damaged.summary() and "no damage" in fresh.summary()
@@ -357,6 +357,20 @@ def test_cli_plan_and_damage_detect(trunk_data, tiny_model, tmp_path, capsys):
     for key in ("cable_lengths", "sdf_sum", "seconds", "tip_error_mm", "mean_centerline_error_mm"):
         assert key in report
     assert len(report["cable_lengths"]) == 4 and out.with_suffix(".png").is_file()
+
+    lo = spec.cable_length_range[:, 0]
+    robot = ["--robot", str(intact.root / "robot.json"), "--device", "cpu"]
+    main([
+        "plan", "--run", str(run), "--target-cables", *[str(v) for v in lo + 0.006], *robot,
+        "--samples", "32", "--rounds", "2", "--refine-steps", "0", "--json", str(tmp_path / "plan2.json"),
+    ])  # fmt: skip
+    assert np.allclose(json.loads((tmp_path / "plan2.json").read_text())["target_cables"], lo + 0.006)
+    with pytest.raises(SystemExit) as exc:
+        main(["plan", "--run", str(run), "--target-cables", "0.1", "0.2", "0.2", "0.2", *robot])
+    assert exc.value.code == 1 and "outside the robot's range" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["plan", "--run", str(run), "--target-cables", "0.19", "0.19", "0.19", "--device", "cpu"])
+    assert exc.value.code == 1 and "expected 4 finite cable lengths" in capsys.readouterr().err
 
     bad = target.copy()
     bad[3] = np.nan

@@ -10,10 +10,11 @@
 - F-score at t (%), t = 2 mm, 5 mm: harmonic mean of precision (share of predicted points within t of
   the ground truth) and recall (share of ground-truth points within t of the prediction).
 
-Sample count: 200,000 area-weighted points per mesh (NICE-SLAM's number). Distances to a point
-sample, not to the surface, are biased upward by about half the sample spacing, 0.5 sqrt(area / n):
-for the trunk (~0.012 m^2) that is 0.012 cm at 200k (5 % of the paper's best Accuracy, 0.24 cm),
-0.018 cm at 100k and 0.006 cm at 1M; 200k costs ~1 s per mesh pair on 2 CPU cores, 1M ~6 s.
+Sample count: 50,000 area-weighted points per mesh by default. Distances to a point sample, not to
+the surface, are biased upward by about half the sample spacing, 0.5 sqrt(area / n): for the trunk
+(~0.012 m^2) that is ~0.025 cm at 50k (10 % of the paper's best Accuracy, 0.24 cm), 0.012 cm at 200k
+(NICE-SLAM's number) and 0.006 cm at 1M. 200k costs ~1 s per mesh pair for a good prediction, but a
+blob-like one (an early model) makes the k-d tree queries from inside it slow (minutes at 200k).
 The two meshes are sampled with different seeds (seed, seed + 1), so identical meshes show that
 bias instead of an exact, misleading 0.
 """
@@ -29,7 +30,7 @@ from scipy.spatial import cKDTree
 
 log = logging.getLogger(__name__)
 
-DEFAULT_POINTS = 200_000
+DEFAULT_POINTS = 50_000
 COMPLETION_THRESHOLD_M = 0.02
 FSCORE_THRESHOLDS_M = {"fscore_2mm": 0.002, "fscore_5mm": 0.005}
 MESH_KEYS = (
@@ -69,10 +70,35 @@ def sample_surface(mesh: trimesh.Trimesh, n_points: int, seed: int) -> np.ndarra
     return np.asarray(points, dtype=np.float64)
 
 
+def nearest_distances(
+    cloud: np.ndarray, queries: np.ndarray, bound: float = 0.05, far_sample: int = 2_000
+) -> np.ndarray:
+    """Distance from each query to its nearest point of `cloud` (metres).
+
+    The k-d tree is queried with an upper bound, so queries far from the cloud (an empty corner of a bad
+    prediction) do not walk the whole tree; those few get a brute-force distance to a seeded subsample of
+    the cloud, which errs by at most the subsample's spacing (small against distances over `bound`).
+    Queries from inside a blob-like closed shell of points remain slow (each visits much of the tree),
+    which is why the default sample count is 50k."""
+    d, _ = cKDTree(cloud).query(queries, distance_upper_bound=bound)
+    far = ~np.isfinite(d)
+    if far.any():
+        rng = np.random.default_rng(0)
+        sub = cloud if len(cloud) <= far_sample else cloud[rng.choice(len(cloud), far_sample, replace=False)]
+        q = queries[far]
+        best = np.full(len(q), np.inf)
+        for i in range(0, len(sub), 2048):
+            block = sub[i : i + 2048]
+            dist = np.sqrt(((q[:, None, :] - block[None, :, :]) ** 2).sum(-1)).min(axis=1)
+            best = np.minimum(best, dist)
+        d[far] = np.maximum(best, bound)
+    return d
+
+
 def point_metrics(pred_points: np.ndarray, gt_points: np.ndarray) -> dict[str, float]:
     """Table I metrics from two point clouds in metres (see the module docstring); cm and %."""
-    d_pred_to_gt, _ = cKDTree(gt_points).query(pred_points, workers=-1)
-    d_gt_to_pred, _ = cKDTree(pred_points).query(gt_points, workers=-1)
+    d_pred_to_gt = nearest_distances(gt_points, pred_points)
+    d_gt_to_pred = nearest_distances(pred_points, gt_points)
     accuracy = 100.0 * float(d_pred_to_gt.mean())
     completeness = 100.0 * float(d_gt_to_pred.mean())
     out = {

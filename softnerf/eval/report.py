@@ -268,8 +268,15 @@ def render_report(results: Mapping[str, Any]) -> str:
         f"({ds['train_images']} images), {ds['test_configs']} test configurations, "
         f"{ds['views']} views of {ds['width']} x {ds['height']} px.",
         f"- Budget `{budget['name']}`: preset `{budget['preset']}`, {budget['iters']} iterations for every "
-        f"method (schedule {'scaled to' if budget.get('scaled_schedule') else 'as in'} the preset), "
-        f"the same dataset, seed {budget.get('seed', 0)}.",
+        f"method, the same dataset, seed {budget.get('seed', 0)}; schedule "
+        + (
+            "scaled from the preset's to these iterations"
+            if budget.get("scaled_schedule")
+            else "the preset's"
+        )
+        + "".join(f", {k} {v}" for k, v in budget.get("schedule", {}).items())
+        + " (SoftNeRF and its ablation are the same run until coarse_iters: error-guided sampling starts "
+        "there).",
         "",
         "## Table II (test split)",
         "",
@@ -280,9 +287,11 @@ def render_report(results: Mapping[str, Any]) -> str:
         f"{budget['final_resolution']}^3 in the scene box). Chamfer-L1 = (Acc + Comp) / 2; F-scores at "
         "2 and 5 mm (our trunk is 19.5 cm long, so 2 cm is lenient). Mask MSE and IoU: "
         + (
-            f"{budget['final_views']} view(s) per test configuration."
-            if budget.get("final_views") is not None
-            else "every view of the test configurations."
+            "every view of the test configurations."
+            if budget.get("final_views") is None
+            else "not measured (budget views 0)."
+            if budget["final_views"] == 0
+            else f"{budget['final_views']} view(s) per test configuration."
         )
         + " The paper's rows are its Table II (its own simulated trunk, 100k iterations on a GPU), for "
         "reference only: a different robot and dataset.",

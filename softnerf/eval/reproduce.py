@@ -23,7 +23,9 @@ Budgets (`BUDGETS`):
 - `cpu`: the `fast` preset at a third of its iterations, so that all three methods train in about
   30 minutes on a 2-core CPU (the preset itself is sized for one method in that time); the schedule
   (warm-up, coarse phase, error-map refreshes, level activation, cos-annealing) is scaled with the
-  iterations so that its proportions stay the preset's.
+  iterations so that its proportions stay the preset's. No mask metrics (views 0): rendering one
+  200 x 200 view costs minutes on such a CPU (measured: 200-240 s on one loaded core), more than the
+  whole 3D evaluation of a configuration; `views=1` adds them.
 - `paper`: the paper's numbers (100k iterations, 10k coarse), for a GPU.
 
 Output folder::
@@ -126,7 +128,7 @@ BUDGETS: dict[str, Budget] = {
     ),
     "cpu": Budget(
         name="cpu", preset="fast", iters_fraction=1 / 3, eval_points=10, eval_configs=3, curve_resolution=128,
-        curve_points=20_000, final_resolution=256, final_views=1, final_points=200_000,
+        curve_points=20_000, final_resolution=256, final_views=0, final_points=200_000,
     ),
     "paper": Budget(
         name="paper", preset="paper", iters_fraction=1.0, eval_points=20, eval_configs=4,
@@ -489,6 +491,13 @@ def _method_seconds(record: dict[str, Any]) -> float:
     return float(sum(record.get(k, 0.0) for k in keys))
 
 
+def _settings(config: dict[str, Any]) -> dict[str, Any]:
+    """A config without what cannot change the result (the CPU thread count)."""
+    out = copy.deepcopy(config)
+    out.get("train", {}).pop("threads", None)
+    return out
+
+
 def _reusable(run: Path, method: str, cfg: Config, data: Path) -> dict[str, Any] | None:
     """The finished record of a method run, if it matches; None if the run must be (re)done."""
     path = run / "reproduce.json"
@@ -499,7 +508,7 @@ def _reusable(run: Path, method: str, cfg: Config, data: Path) -> dict[str, Any]
     ):
         return None
     record = _read_json(path)
-    if record.get("config") != cfg.to_dict():
+    if _settings(record.get("config", {})) != _settings(cfg.to_dict()):
         raise ValueError(
             f"{path}: config: the finished {method} run was made with other settings; "
             "use another --out or the same budget options"

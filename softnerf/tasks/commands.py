@@ -41,10 +41,10 @@ def run_dataset(run: Path) -> Path | None:
 
 
 def _write_json(path: Path, data: Any) -> None:
-    from softnerf.tasks.damage import _finite
+    from softnerf.tasks.damage import finite_json
     from softnerf.utils import atomic_write_text
 
-    atomic_write_text(Path(path), _json.dumps(_finite(data), indent=2))
+    atomic_write_text(Path(path), _json.dumps(finite_json(data), indent=2))
 
 
 def plan(
@@ -160,8 +160,8 @@ def damage(
     reference: Path | None = None,
     measure: Literal["point", "block"] = "point",
     downsample: int | None = None,
-    views: int | None = 8,
-    max_configs: int | None = None,
+    views: int | None = 4,
+    max_configs: int | None = 32,
     mesh_configs: int = 3,
     mesh_resolution: int = 128,
     command_mapping: Literal["range", "none"] = "range",
@@ -194,9 +194,10 @@ def damage(
             stored in the model for this measure, else the run's own dataset, RUN/dataset.json).
         measure: point: the mask at every N-th pixel (sensitive); block: block averages at the
             training's 1/N, which can use the error stored at the end of training (coarse).
-        downsample: N (default: point: about 50 x 50 points per image; block: the training's N).
+        downsample: N (default: point: about 25 x 25 points per image; block: the training's N).
         views: images per configuration used for detection (evenly spaced).
-        max_configs: configurations used for detection (default: all).
+        max_configs: configurations used for detection, of the new and of the reference data (a seeded
+            subset; None: all).
         mesh_configs: configurations with ground-truth meshes for the 3D metrics (0: none).
         mesh_resolution: grid points per axis of the predicted meshes.
         command_mapping: range: the new cable lengths are placed in the model's range by their position

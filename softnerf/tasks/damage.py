@@ -10,7 +10,7 @@ The error of one image is a mask MSE at reduced resolution (cheap on a CPU; `vie
 
 - "point" (the default): the model's mask rendered through the centres of every N-th pixel in each
   direction (`SelfModel.render_pixels`) against the ground-truth mask at those same pixels. N is
-  chosen per image for a grid of about 50 x 50 points (N = min(H, W) // 50: 4 at 200 px, 26 at
+  chosen per image for a grid of about 25 x 25 points (N = min(H, W) // 25: 8 at 200 px, 52 at
   1300 px), or given. A perfect model scores 0, so the error is the model's own.
 - "block": what training stores (`softnerf.train.trainer.training_summary`): the ground-truth mask
   averaged over N x N blocks against the mask rendered through the blocks' centres, N = the model's
@@ -20,16 +20,18 @@ The error of one image is a mask MSE at reduced resolution (cheap on a CPU; `vie
 
 Measured with stand-in models whose masks are ray-cast from the simulator's own surface with the
 radius 10, 20, 30 % too large (a model error of 0.0024-0.0074 MSE), on 200 px images (6 configurations,
-8 views), reference on another intact dataset, damage = the last 2 discs lost: point measure
-(N = 4): fresh intact data ratio 1.11 / 1.05 / 1.04, damaged 3.43 / 2.05 / 1.61; block measure at
-N = 20: fresh 1.09 / 1.09 / 1.11, damaged 1.24 / 1.22 / 1.26 (blind). At 160 px (4 views): point fresh
-1.08 / 1.08 / 1.06, damaged 3.27 / 2.06 / 1.61.
+8 views), reference on another intact dataset, damage = the last 2 discs lost: point measure at
+N = 8: fresh intact data ratio 0.79 / 1.04 / 0.92, damaged 3.11 / 2.20 / 1.56 (N = 4: fresh 1.11 /
+1.05 / 1.04, damaged 3.43 / 2.05 / 1.61; 4 views instead of 8 change these by up to 0.2, 1.5 for the
+first damaged one); block measure at N = 20: fresh 1.09 / 1.09 / 1.11, damaged 1.24 / 1.22 / 1.26
+(blind). 25 x 25 points per image are nearly as sensitive as 50 x 50 at a quarter of the rays, which
+matter: `SelfModel.render_pixels` renders a few hundred to a few thousand rays a second on a CPU.
 
 The reference is the model's error on its original data by the same measure: computed on request on
 the original dataset (its train split: what the model was fitted to), given as a number, or stored in
 `model.meta` (`store_reference`; `recover` stores one for the recovered model; for "block", the
 training's own value). Why a threshold of 1.5: between the ratios above on fresh data of the same
-robot (1.04-1.11) and on the damaged one (1.6 and up). A trained model's error on new motions also
+robot (0.8-1.1) and on the damaged one (1.56 and up). A trained model's error on new motions also
 exceeds its training error by its generalisation gap (unseen cable lengths), which must stay below
 50 % for the default to hold; a lost part of the body adds the whole missing silhouette and the
 changed bending to every image, an MSE of about 0.004-0.005 on these images, so a model whose own
@@ -56,6 +58,8 @@ import io
 import json
 import math
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -66,7 +70,7 @@ import torch
 from softnerf.utils import atomic_write, atomic_write_text
 
 DEFAULT_THRESHOLD = 1.5
-GRID_POINTS = 50  # the point measure's grid: about this many points along the shorter image side
+GRID_POINTS = 25  # the point measure's grid: about this many points along the shorter image side
 CommandMapping = Literal["range", "none"]
 Measure = Literal["point", "block"]
 CURVE_FIELDS = [
@@ -248,8 +252,8 @@ def reference_error(
     model: Any,
     reference: Any,
     split: str = "train",
-    views: int | None = 8,
-    max_configs: int | None = 64,
+    views: int | None = 4,
+    max_configs: int | None = 32,
     measure: Measure = "point",
     downsample: int | None = None,
     command_mapping: CommandMapping = "range",
@@ -266,8 +270,8 @@ def store_reference(
     model: Any,
     reference: Any,
     split: str = "train",
-    views: int | None = 8,
-    max_configs: int | None = 64,
+    views: int | None = 4,
+    max_configs: int | None = 32,
     measure: Measure = "point",
     downsample: int | None = None,
     command_mapping: CommandMapping = "range",
@@ -286,6 +290,25 @@ def store_reference(
 
 
 # ----------------------------------------------------------------------------------------- 3D
+def denormals_flushed() -> bool:
+    """Whether the CPU flushes denormals (torch.set_flush_denormal(True), which training sets)."""
+    return float(np.array([5e-324])[0] * np.float64(1.0)) == 0.0
+
+
+@contextmanager
+def keep_denormals() -> Iterator[None]:
+    """IEEE denormals inside the block, the previous mode after: scipy's cKDTree (the 3D metrics)
+    segfaults on these meshes while denormals are flushed (seen after a `Trainer` was made)."""
+    flushed = denormals_flushed()
+    if flushed:
+        torch.set_flush_denormal(False)
+    try:
+        yield
+    finally:
+        if flushed:
+            torch.set_flush_denormal(True)
+
+
 def shape_metrics(
     model: Any,
     dataset: Any,
@@ -310,7 +333,9 @@ def shape_metrics(
         cables = map_cable_lengths(
             lengths[c], dataset.cable_length_range, model.cable_length_range, command_mapping
         )
-        per[str(c)] = mesh_metrics(model.mesh(cables, resolution=resolution), gt, n_points=n_points)
+        pred = model.mesh(cables, resolution=resolution)
+        with keep_denormals():
+            per[str(c)] = mesh_metrics(pred, gt, n_points=n_points)
     if not per:
         return {}
     return {"mean": mean_metrics(per), "per_config": per, "resolution": resolution, "points": n_points}
@@ -358,7 +383,7 @@ class DetectionReport:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["per_config"] = {str(k): v for k, v in self.per_config.items()}
-        return _finite(d)
+        return finite_json(d)
 
     def summary(self) -> str:
         """One paragraph for the terminal."""
@@ -379,12 +404,12 @@ class DetectionReport:
         return text
 
 
-def _finite(value: Any) -> Any:
+def finite_json(value: Any) -> Any:
     """inf / NaN -> None, recursively (strict JSON)."""
     if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
+        return {k: finite_json(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
+        return [finite_json(v) for v in value]
     if isinstance(value, float | np.floating):
         return float(value) if math.isfinite(value) else None
     if isinstance(value, np.integer):
@@ -399,8 +424,8 @@ def detect(
     dataset: Any,
     reference: Any = None,
     threshold: float = DEFAULT_THRESHOLD,
-    views: int | None = 8,
-    max_configs: int | None = None,
+    views: int | None = 4,
+    max_configs: int | None = 32,
     split: str | None = None,
     reference_split: str = "train",
     measure: Measure = "point",
@@ -421,11 +446,12 @@ def detect(
             dataset (a `Dataset`), on which it is computed now.
         threshold: damage is declared when new error / reference error exceeds it.
         views: images per configuration (evenly spaced over its views); None: all.
-        max_configs: configurations of the new dataset (a seeded random subset); None: all.
+        max_configs: configurations of the new dataset (a seeded random subset; the reference dataset's
+            too); None: all.
         split: which frames of the new dataset (None: all of them).
         reference_split: the split of a reference dataset (default "train": what the model was fitted to).
         measure: "point" (default) or "block" (module docstring).
-        downsample: N (default: point: about 50 x 50 points per image; block: the model's training N).
+        downsample: N (default: point: about 25 x 25 points per image; block: the model's training N).
         mesh_configs: configurations with ground-truth meshes on which the 3D metrics are computed (0: none).
         mesh_resolution: grid points per axis of the predicted meshes.
         command_mapping: "range" or "none" (module docstring).
@@ -454,7 +480,15 @@ def detect(
             raise ValueError(f"reference: a reference error must be a finite number >= 0, got {reference}")
     else:
         ref = reference_error(
-            model, reference, reference_split, views, 64, measure, downsample, command_mapping, progress
+            model,
+            reference,
+            reference_split,
+            views,
+            max_configs,
+            measure,
+            downsample,
+            command_mapping,
+            progress,
         )
         source = f"computed: {reference.root} ({reference_split})"
     frames = select_frames(dataset, split, views, max_configs)
@@ -646,8 +680,8 @@ def recover(
         config: training config (default: the model's own, see `recovery_config`).
         lr_scale: scales both learning rates of the config.
         eval_views, eval_max_configs: held-out images per configuration and configurations evaluated.
-        reference_views: images per training configuration (of at most 64) on which the recovered
-            model's own error is measured and stored as its detection reference.
+        reference_views: images per training configuration (of at most eval_max_configs) on which the
+            recovered model's own error is measured and stored as its detection reference.
         mesh_configs: held-out configurations with ground-truth meshes for the 3D metrics (0: none).
         mesh_resolution: grid points per axis of those meshes.
         reference: the error to plot as the model's original error (e.g. `DetectionReport.reference_error`).
@@ -728,7 +762,7 @@ def recover(
         "recovered_reference_error": recovered.meta["detection_reference"]["error"],
         "model": str(out / "model.pt"),
     }
-    record = _finite({"summary": summary, "curve": curve})
+    record = finite_json({"summary": summary, "curve": curve})
     atomic_write_text(out / "recovery.json", json.dumps(record, indent=2))
     recovered.save(out / "model.pt")
     return RecoveryResult(recovered, curve, out, summary)
@@ -768,8 +802,8 @@ def run_scenario(
     iters: int = 5000,
     eval_every: int = 1000,
     threshold: float = DEFAULT_THRESHOLD,
-    views: int | None = 8,
-    max_configs: int | None = None,
+    views: int | None = 4,
+    max_configs: int | None = 32,
     configs: int | None = None,
     new_views: int | None = None,
     resolution: int | None = None,
@@ -803,7 +837,7 @@ def run_scenario(
     fresh = _simulated_like(intact, out / "data_fresh", 0, seed, sizes, progress)
     damaged = _simulated_like(intact, out / "data_damaged", damage, seed, sizes, progress)
 
-    ref = reference_error(model, intact, "train", views, 64, "point", downsample, "range", progress)
+    ref = reference_error(model, intact, "train", views, max_configs, "point", downsample, "range", progress)
     kw: dict[str, Any] = dict(
         threshold=threshold, views=views, max_configs=max_configs, downsample=downsample, progress=progress
     )
@@ -862,7 +896,7 @@ def run_scenario(
         "shape_after": shape_after.get("mean", {}),
         "seconds": round(time.perf_counter() - t0, 1),
     }
-    report = _finite(report)
+    report = finite_json(report)
     atomic_write_text(out / "scenario.json", json.dumps(report, indent=2))
     atomic_write_text(out / "scenario.md", scenario_markdown(report))
     return report
@@ -874,7 +908,7 @@ def scenario_markdown(r: dict[str, Any]) -> str:
     def f(v: Any, fmt: str = "{:.5f}") -> str:
         return "-" if v is None else fmt.format(v)
 
-    n = "auto (about 50 x 50 points per image)" if r["downsample"] is None else r["downsample"]
+    n = "auto (about 25 x 25 points per image)" if r["downsample"] is None else r["downsample"]
     lines = [
         f"# Damage scenario: {r['damage']} terminal discs removed",
         "",
@@ -934,6 +968,7 @@ __all__ = [
     "commands_in_model_space",
     "detect",
     "downsample_mask",
+    "finite_json",
     "frame_mask_error",
     "grid_pixels",
     "map_cable_lengths",

@@ -11,8 +11,10 @@ The score of a cable-length set c, over the K target points p_1..p_K (metres; p_
 The body points should be inside; the tip point, the centre of the tip face, on the surface; the J
 points q_j past the tip (along the last centreline direction, at tip_clearance * j / J) outside. Without
 the last two terms the score pays a plan whose body runs past the tip (a longer or less compressed
-trunk, or one that bends away just after it), since the tip point then lies deeper inside: on an
-analytic stand-in this bias was 0.5-15 mm of tip error; with them, under 0.1 mm.
+trunk, or one that bends away just after it), since the tip point then lies deeper inside. On an
+analytic stand-in model (tests/test_tasks.py): in early runs without either term (4 targets, one
+elite) the plans ran 1-16 mm past the tip; on 12 random targets with the tip term alone 3 ended 8-18 mm
+off; with both, all 12 under 0.1 mm (0.2 mm without the gradient refinement).
 
 Why not the paper's plain sum of SDF? At a good plan every point is inside the body, and then the score
 *is* the sum of SDF (divided by K). But with the plain sum a plan may leave some points outside (each
@@ -27,9 +29,10 @@ linearly with the offset, so the plain sum is smallest when the predicted axis r
 The search (the paper's, batched: one `model.sdf(points, (samples, C))` call per round):
   round 0: `samples` cable-length sets drawn uniformly within the model's range;
   round k: `samples` Gaussian perturbations of the best `elites` sets so far (the paper keeps the single
-           best; a few elites keep the search out of the first basin it finds: on the stand-in, 1 of 8
-           targets failed with 1 elite, none of 12 with 8), sigma_k = init_sigma * sigma_decay^(k-1) of
-           each cable's range, clipped to the range; the elites themselves stay in;
+           best; a few elites keep the search out of the first basin it finds: on the stand-in, 3 of 12
+           targets ended 10-18 mm off with 1 elite, none with 8), with the standard deviation
+           sigma_k = init_sigma * sigma_decay^(k-1) of each cable's range, clipped to the range; the
+           elites themselves stay in;
   stop at `rounds`, when sigma_k < min_sigma, when the best score is below `threshold` (metres; none by
   default, since the score of a perfect plan, minus the mean depth of the centreline, depends on the
   robot's radii), or after `time_budget` seconds.

@@ -323,8 +323,8 @@ class Trainer:
         bar = tqdm(total=total, initial=self.iteration, disable=not self.progress, dynamic_ncols=True)
         acc: list[StepStats] = []
         while self.iteration < total:
+            t0 = time.perf_counter()  # elapsed counts the steps and the error-map renders
             self.maybe_refresh_error_maps()
-            t0 = time.perf_counter()
             stats = self.step()
             self.elapsed += time.perf_counter() - t0
             acc.append(stats)

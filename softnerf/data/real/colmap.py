@@ -211,6 +211,7 @@ class SfMOptions:
         min_num_matches: verified matches for an image pair to count.
         first_octave: SIFT's first octave: -1 (COLMAP's default) upsamples the image twice, finding more
             small features; 0 is about 3x faster.
+        verbose: show COLMAP's own log (else only its warnings and errors).
     """
 
     camera_model: str = "SIMPLE_RADIAL"
@@ -223,6 +224,7 @@ class SfMOptions:
     seed: int = 0
     min_num_matches: int = 15
     first_octave: int = -1
+    verbose: bool = False
 
     def __post_init__(self) -> None:
         if self.camera_model not in SUPPORTED_MODELS:
@@ -284,9 +286,24 @@ def run_sfm(
         the cameras of the largest reconstruction; `info` also has `reconstructions` (the size of each).
     """
     pycolmap = _pycolmap()
+    level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = 0 if options.verbose else 1
+    try:
+        return _run_sfm(pycolmap, Path(work), images, robot_masks, groups, options)
+    finally:
+        pycolmap.logging.minloglevel = level
+
+
+def _run_sfm(
+    pycolmap: Any,
+    work: Path,
+    images: dict[str, np.ndarray],
+    robot_masks: dict[str, np.ndarray],
+    groups: dict[str, list[str]],
+    options: SfMOptions,
+) -> PoseResult:
     from PIL import Image
 
-    work = Path(work)
     image_dir, mask_dir, sparse = work / "images", work / "masks", work / "sparse"
     for name, rgb in images.items():
         (image_dir / name).parent.mkdir(parents=True, exist_ok=True)
@@ -445,6 +462,16 @@ def visual_hull(
     return points[seen_by >= max(1, math.ceil(0.5 * len(views)))]
 
 
+def _dilate(mask: np.ndarray, radius_px: float) -> np.ndarray:
+    import cv2
+
+    r = int(math.ceil(radius_px))
+    if r <= 0:
+        return mask
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    return cv2.dilate(mask.astype(np.uint8), kernel).astype(bool)
+
+
 def point_set_diameter(points: np.ndarray) -> float:
     """The greatest distance between two of the points (over their convex hull's vertices)."""
     from scipy.spatial import ConvexHull, QhullError
@@ -532,16 +559,19 @@ def normalize_world(
     half_fov = math.atan(0.5 * max(cam0.width / cam0.fx, cam0.height / cam0.fy))
     half = float(np.median(dists)) * math.tan(half_fov) * 1.2
     hulls: dict[int, np.ndarray] = {}
+    step = 2 * half / resolution
     for config, views in views_by_config.items():
         misses = 1 if len(views) >= 8 else 0
-        coarse = visual_hull(views, center, half, resolution, misses)
+        # The coarse pass dilates the masks by a voxel's image size, so that thin parts (the tip) cannot
+        # fall between the voxel centres and be cut from the box of the fine pass.
+        coarse_views = [(cam, _dilate(m, cam.fx * step / float(np.median(dists)))) for cam, m in views]
+        coarse = visual_hull(coarse_views, center, half, resolution, misses)
         if len(coarse) == 0:
             raise SfMError(
                 f"configuration {config}: the visual hull of its masks is empty: the masks and the camera "
                 "poses do not agree (bad segmentation or poses)"
             )
         lo, hi = coarse.min(axis=0), coarse.max(axis=0)
-        step = 2 * half / resolution
         c2, h2 = 0.5 * (lo + hi), 0.5 * float(np.max(hi - lo)) + 2 * step
         fine = visual_hull(views, c2, h2, resolution, misses)
         hulls[config] = fine if len(fine) else coarse
