@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "plan": ("softnerf.tasks.commands:plan", "3D-aware motion planning: cable lengths for a target shape"),
     "damage": ("softnerf.tasks.commands:damage", "damage detection and recovery"),
     "import-video": ("softnerf.data.real.commands:import_video", "videos/photos of a real robot -> dataset"),
+    "capture": ("softnerf.data.real.commands:simulate_capture", "simulate a hand-held video capture"),
     "bench": ("softnerf.eval.commands:bench", "reproduction benchmarks (Table II / Fig. 4)"),
     "demo": ("softnerf.demo:demo", "the quick-start job: small dataset, short training, report"),
 }

@@ -64,6 +64,7 @@ import trimesh
 from softnerf.config import Config
 from softnerf.config import preset as make_preset
 from softnerf.eval.metrics import (
+    DEFAULT_POINTS,
     MESH_KEYS,
     failed_mesh_metrics,
     mean_metrics,
@@ -116,7 +117,7 @@ class Budget:
     curve_points: int = 20_000
     final_resolution: int = 256
     final_views: int | None = 1
-    final_points: int = 200_000
+    final_points: int = DEFAULT_POINTS
     threads: int = 0
     figure_width: int = 320
 
@@ -128,7 +129,7 @@ BUDGETS: dict[str, Budget] = {
     ),
     "cpu": Budget(
         name="cpu", preset="fast", iters_fraction=1 / 3, eval_points=10, eval_configs=3, curve_resolution=128,
-        curve_points=20_000, final_resolution=256, final_views=0, final_points=200_000,
+        curve_points=20_000, final_resolution=256, final_views=0, final_points=DEFAULT_POINTS,
     ),
     "paper": Budget(
         name="paper", preset="paper", iters_fraction=1.0, eval_points=20, eval_configs=4,

@@ -18,6 +18,7 @@ def train(
     eikonal: Literal["analytic", "finite_difference"] | None = None,
     seed: int = 0,
     threads: int = 0,
+    color_loss_in_mask_only: bool = False,
     progress: bool = True,
 ) -> None:
     """Train a self-model on a dataset written by `softnerf simulate` or `softnerf import-video`.
@@ -33,7 +34,8 @@ def train(
         resume: continue the run in --out from its last checkpoint (same options required).
         eikonal: Eikonal gradients: analytic double-backward or finite differences (default: the preset's).
         seed: seed of the initialisation and the data order.
-        threads: CPU threads (0 = all cores).
+        threads: CPU threads (0 = all cores; on a busy machine 1 is much faster).
+        color_loss_in_mask_only: colour loss only inside the masks (real data with a textured background).
         progress: show a progress bar.
     """
     from softnerf.config import preset as make_preset
@@ -48,6 +50,7 @@ def train(
         cfg.train.eikonal = eikonal
     cfg.train.seed = seed
     cfg.train.threads = threads
+    cfg.train.color_loss_in_mask_only = color_loss_in_mask_only
     model = train_run(data, out, cfg, device=device, resume=resume, progress=progress)
     err = model.meta.get("train_error", {})
     print(
