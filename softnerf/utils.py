@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import os
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -46,3 +47,24 @@ def setup_cpu(threads: int = 0) -> None:
     torch.set_flush_denormal(True)
     if threads > 0:
         torch.set_num_threads(threads)
+
+
+def denormals_flushed() -> bool:
+    """Whether the CPU flushes denormals (torch.set_flush_denormal(True), which training sets)."""
+    import numpy as np
+
+    return float(np.array([5e-324])[0] * np.float64(1.0)) == 0.0
+
+
+@contextmanager
+def keep_denormals() -> Iterator[None]:
+    """IEEE denormals inside the block, the previous mode after: scipy's cKDTree (the 3D metrics)
+    segfaults on the meshes' point samples while denormals are flushed."""
+    flushed = denormals_flushed()
+    if flushed:
+        torch.set_flush_denormal(False)
+    try:
+        yield
+    finally:
+        if flushed:
+            torch.set_flush_denormal(True)

@@ -80,7 +80,10 @@ def nearest_distances(
     the cloud, which errs by at most the subsample's spacing (small against distances over `bound`).
     Queries from inside a blob-like closed shell of points remain slow (each visits much of the tree),
     which is why the default sample count is 50k."""
-    d, _ = cKDTree(cloud).query(queries, distance_upper_bound=bound)
+    from softnerf.utils import keep_denormals
+
+    with keep_denormals():
+        d, _ = cKDTree(cloud, balanced_tree=False).query(queries, distance_upper_bound=bound)
     far = ~np.isfinite(d)
     if far.any():
         rng = np.random.default_rng(0)

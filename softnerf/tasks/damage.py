@@ -58,8 +58,6 @@ import io
 import json
 import math
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -67,7 +65,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from softnerf.utils import atomic_write, atomic_write_text
+from softnerf.utils import atomic_write, atomic_write_text, denormals_flushed, keep_denormals  # noqa: F401
 
 DEFAULT_THRESHOLD = 1.5
 GRID_POINTS = 25  # the point measure's grid: about this many points along the shorter image side
@@ -290,25 +288,6 @@ def store_reference(
 
 
 # ----------------------------------------------------------------------------------------- 3D
-def denormals_flushed() -> bool:
-    """Whether the CPU flushes denormals (torch.set_flush_denormal(True), which training sets)."""
-    return float(np.array([5e-324])[0] * np.float64(1.0)) == 0.0
-
-
-@contextmanager
-def keep_denormals() -> Iterator[None]:
-    """IEEE denormals inside the block, the previous mode after: scipy's cKDTree (the 3D metrics)
-    segfaults on these meshes while denormals are flushed (seen after a `Trainer` was made)."""
-    flushed = denormals_flushed()
-    if flushed:
-        torch.set_flush_denormal(False)
-    try:
-        yield
-    finally:
-        if flushed:
-            torch.set_flush_denormal(True)
-
-
 def shape_metrics(
     model: Any,
     dataset: Any,
