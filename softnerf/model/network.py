@@ -66,6 +66,15 @@ class SelfModelNet(nn.Module):
         out = self.sdf_normalized(xs, fk).reshape(B, P)
         return out * self.norm.scale if self.method == "softnerf" else out
 
+    def near_far(
+        self, o: torch.Tensor, d: torch.Tensor, box_margin: float
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Near/far of normalised rays in the scene box grown by `box_margin` of its size per side."""
+        box = self.norm.box_normalized()
+        margin = (box[1] - box[0]) * box_margin
+        near, far, _ = box_near_far(o, d, torch.stack([box[0] - margin, box[1] + margin]))
+        return near, far
+
     def render_rays(
         self,
         rays_o: torch.Tensor,
@@ -80,9 +89,7 @@ class SelfModelNet(nn.Module):
         """Render rays (metres, world frame); f_k: (R, K) kinematic features per ray."""
         rcfg = render_cfg or self.cfg.render
         o = self.norm.points(rays_o)
-        box = self.norm.box_normalized()
-        margin = (box[1] - box[0]) * rcfg.box_margin
-        near, far, _ = box_near_far(o, rays_d, torch.stack([box[0] - margin, box[1] + margin]))
+        near, far = self.near_far(o, rays_d, rcfg.box_margin)
         if self.method == "trbst":
             return render_occupancy(
                 lambda x, idx: self.field.raw(x, f_k[idx]),

@@ -27,7 +27,7 @@ import torch
 from softnerf.config import Config
 from softnerf.model.selfmodel import SelfModel
 from softnerf.render.neus import sample_along_rays, section_alpha, transmittance_weights
-from softnerf.render.rays import box_near_far, pixel_rays
+from softnerf.render.rays import pixel_rays
 from softnerf.train.losses import color_loss, eikonal_loss, mask_loss, psnr
 from softnerf.train.samplers import ErrorGuidedPixelSampler, UniformPixelSampler
 from softnerf.utils import atomic_write, atomic_write_text, resolve_device, setup_cpu
@@ -250,9 +250,7 @@ class Trainer:
                 rays_o, rays_d, f_k.expand(rays_o.shape[0], -1), training=False
             ).mask.clamp(0, 1)
         o = net.norm.points(rays_o)
-        box = net.norm.box_normalized()
-        margin = (box[1] - box[0]) * self.cfg.render.box_margin
-        near, far, _ = box_near_far(o, rays_d, torch.stack([box[0] - margin, box[1] + margin]))
+        near, far = net.near_far(o, rays_d, self.cfg.render.box_margin)
         fk = f_k.expand(o.shape[0], -1)
 
         def sdf_fn(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
