@@ -51,6 +51,12 @@ class TRBSTConfig:
     cmd_frequencies: int = 10
     branch_width: int = 128
     occupancy_threshold: float = 0.5  # level set of the occupancy used as the TRBST shape
+    # Ours, not PAPER.md's: with relu, one step that pushes o1 below zero everywhere ends training (every
+    # ray renders 0, no gradient reaches any weight; measured on `default`: dead after ~60 iterations).
+    # softplus keeps a gradient, and the o1 bias starts at `init_density_bias` so that a ray through the
+    # whole box starts near 0.2 rather than ~5 (64 samples without transmittance).
+    density_activation: Literal["relu", "softplus"] = "softplus"
+    init_density_bias: float = -5.0
 
 
 @dataclass

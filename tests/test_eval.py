@@ -234,7 +234,7 @@ def test_no_zero_crossing_gives_empty_mesh_and_warning(caplog):
     with caplog.at_level(logging.WARNING):
         m = extract_mesh(lambda p: p.norm(dim=-1) + 1.0, BOUNDS, resolution=32)
     assert isinstance(m, trimesh.Trimesh) and len(m.faces) == 0
-    assert "no zero crossing" in caplog.text
+    assert "no level-set crossing" in caplog.text and "outside everywhere" in caplog.text
     with caplog.at_level(logging.WARNING):
         m = extract_mesh(lambda p: torch.full((len(p),), float("nan")), BOUNDS, resolution=32)
     assert len(m.faces) == 0 and "NaN" in caplog.text
@@ -355,7 +355,7 @@ class FakeModel:
             r = -1.0
         return extract_mesh(lambda p: p.norm(dim=-1) - r, BOUNDS, resolution=resolution)
 
-    def render(self, camera: FakeCamera, cable_lengths: np.ndarray) -> dict[str, np.ndarray]:
+    def render(self, camera: FakeCamera, cable_lengths: np.ndarray, with_rgb: bool = True) -> dict:
         mask = camera.disk(float(cable_lengths[0]) + self.offset).astype(np.float32)
         return {"rgb": np.repeat(mask[..., None], 3, axis=-1), "mask": mask}
 

@@ -116,3 +116,33 @@ def test_save_load_roundtrip(tmp_path):
         SelfModel.load(tmp_path / "bad.pt")
     with pytest.raises(FileNotFoundError):
         SelfModel.load(tmp_path / "empty_run_dir_missing")
+
+
+def test_mask_only_render_matches_full_render_and_the_sphere_silhouette():
+    from softnerf.data.cameras import Camera
+
+    model = SelfModel.create(tiny(), BOX, RANGE, device="cpu")
+    with torch.no_grad():
+        model.net.field.variance.fill_(0.6)  # a sharp surface: s = exp(6)
+    cables = RANGE.mean(axis=1)
+    center = BOX.mean(axis=0)
+    scale = (BOX[1] - BOX[0]).max() / 2
+    d, f, n = 0.6, 40.0, 32
+    c2w = np.eye(4)
+    c2w[:3, 3] = center + [0.0, 0.0, d]  # looks along -z at the centre
+    cam = Camera(c2w=c2w, fx=f, fy=f, cx=n / 2, cy=n / 2, width=n, height=n)
+    full = model.render(cam, cables)
+    cheap = model.render(cam, cables, with_rgb=False)
+    assert "rgb" not in cheap and cheap["mask"].shape == (n, n)
+    assert np.abs(full["mask"] - cheap["mask"]).mean() < 0.03
+    # an exact sphere of radius 0.5 (normalised) in place of the field: the analytic silhouette, a disc
+    # of angular radius asin(r / d) around the principal point, and the depth of its near side
+    model.net.field.sdf = lambda x, f_k: x.norm(dim=-1) - 0.5
+    r = 0.5 * scale
+    mask, depth = (model.render(cam, cables, with_rgb=False)[k] for k in ("mask", "depth"))
+    rows, cols = np.mgrid[0:n, 0:n] + 0.5
+    radius_px = f * np.tan(np.arcsin(r / d))
+    dist = np.hypot(cols - n / 2, rows - n / 2)
+    assert (mask[dist < radius_px - 1.0] > 0.95).all()
+    assert (mask[dist > radius_px + 1.0] < 0.05).all()
+    assert abs(depth[n // 2, n // 2] - (d - r)) < 0.05 * r

@@ -96,7 +96,7 @@ class OracleModel:
             self._meshes[key] = sweep_mesh(s.centerline, s.frames, s.radii * self.radius_scale, 24)
         return self._meshes[key]
 
-    def render_pixels(self, camera, cable_lengths, pixels):
+    def render_pixels(self, camera, cable_lengths, pixels, with_rgb=False):
         mesh = self._mesh(cable_lengths.detach().cpu().numpy())
         px = pixels.detach().cpu().numpy().astype(np.float64) + 0.5
         d_cam = np.stack(

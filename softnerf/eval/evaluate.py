@@ -43,7 +43,9 @@ class SelfModelLike(Protocol):
 
     def mesh(self, cable_lengths: np.ndarray, resolution: int = 256) -> trimesh.Trimesh: ...
 
-    def render(self, camera: Any, cable_lengths: np.ndarray) -> dict[str, np.ndarray]: ...
+    def render(
+        self, camera: Any, cable_lengths: np.ndarray, with_rgb: bool = True
+    ) -> dict[str, np.ndarray]: ...
 
 
 def _frames_of(dataset: Any, split: str) -> dict[int, list[Any]]:
@@ -114,7 +116,7 @@ def evaluate_config(
             atomic_write(mesh_out, lambda p: pred.export(p, file_type="ply"))
     per_view = []
     for frame in frames:
-        rendered = model.render(frame.camera, lengths)
+        rendered = model.render(frame.camera, lengths, with_rgb=False)
         if "mask" not in rendered:
             raise ValueError(f"model.render: result has no 'mask' (keys: {sorted(rendered)})")
         per_view.append(mask_metrics(_to_numpy(rendered["mask"]), dataset.load_mask(frame)))

@@ -238,9 +238,8 @@ def grid_to_mesh(grid: SampledGrid, largest_component: bool = False) -> trimesh.
     v = grid.values
     if not (v.min() < 0 < v.max()):
         log.warning(
-            "extract_mesh: the field has no zero crossing in the bounds (range [%g, %g]); empty mesh",
-            float(v.min()),
-            float(v.max()),
+            "extract_mesh: the field is %s everywhere in the bounds (no level-set crossing); empty mesh",
+            "outside" if v.max() <= 0 else "inside",
         )
         return trimesh.Trimesh()
     from skimage.measure import marching_cubes

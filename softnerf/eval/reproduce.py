@@ -290,10 +290,10 @@ class FlushedQueries:
         finally:
             torch.set_flush_denormal(False)
 
-    def render(self, camera: Any, cable_lengths: Any) -> dict[str, np.ndarray]:
+    def render(self, camera: Any, cable_lengths: Any, with_rgb: bool = True) -> dict[str, np.ndarray]:
         torch.set_flush_denormal(True)
         try:
-            return self.model.render(camera, cable_lengths)
+            return self.model.render(camera, cable_lengths, with_rgb=with_rgb)
         finally:
             torch.set_flush_denormal(False)
 

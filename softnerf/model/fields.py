@@ -164,6 +164,12 @@ class TRBSTField(nn.Module):
             nn.Linear(2 * w, 2 * w), nn.ReLU(), nn.Linear(2 * w, w), nn.ReLU(), nn.Linear(w, 32), nn.ReLU(),
             nn.Linear(32, 2),
         )  # fmt: skip
+        with torch.no_grad():
+            self.decoder[-1].bias[1] = cfg.init_density_bias
+
+    def density(self, o1: torch.Tensor) -> torch.Tensor:
+        """The non-negative density of the occupancy logit o1 (relu in TRBST; softplus by default)."""
+        return torch.relu(o1) if self.cfg.density_activation == "relu" else nn.functional.softplus(o1)
 
     def kinematic_features(self, cables_normalized: torch.Tensor) -> torch.Tensor:
         return self.cmd_branch(self.cmd_encoding(cables_normalized))
@@ -173,5 +179,5 @@ class TRBSTField(nn.Module):
         return self.decoder(torch.cat([self.pos_branch(self.pos_encoding(x)), f_k], dim=-1))
 
     def occupancy(self, x: torch.Tensor, f_k: torch.Tensor) -> torch.Tensor:
-        """alpha = 1 - exp(-relu(o1)) in [0, 1): the TRBST opacity of a sample, used as its occupancy."""
-        return 1.0 - torch.exp(-torch.relu(self.raw(x, f_k)[:, 1]))
+        """alpha = 1 - exp(-density(o1)) in [0, 1): the TRBST opacity of a sample, used as its occupancy."""
+        return 1.0 - torch.exp(-self.density(self.raw(x, f_k)[:, 1]))

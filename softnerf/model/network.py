@@ -12,7 +12,13 @@ from torch import nn
 
 from softnerf.config import Config
 from softnerf.model.fields import KinematicSDFField, SceneNormalization, TRBSTField
-from softnerf.render.neus import RenderOutput, render_neus, sample_along_rays
+from softnerf.render.neus import (
+    RenderOutput,
+    render_neus,
+    sample_along_rays,
+    section_alpha,
+    transmittance_weights,
+)
 from softnerf.render.occupancy import render_occupancy
 from softnerf.render.rays import box_near_far
 
@@ -93,7 +99,7 @@ class SelfModelNet(nn.Module):
         if self.method == "trbst":
             return render_occupancy(
                 lambda x, idx: self.field.raw(x, f_k[idx]),
-                o, rays_d, near, far, rcfg.n_uniform, training, self._inside_box,
+                o, rays_d, near, far, rcfg.n_uniform, training, self._inside_box, self.field.density,
             )  # fmt: skip
 
         field: KinematicSDFField = self.field  # type: ignore[assignment]
@@ -123,3 +129,32 @@ class SelfModelNet(nn.Module):
             sdf_color, o, rays_d, z, far, field.inv_s(), cos_anneal_ratio,
             torch.sigmoid(self.background), self._inside_box,
         )  # fmt: skip
+
+    @torch.no_grad()
+    def render_mask(
+        self, rays_o: torch.Tensor, rays_d: torch.Tensor, f_k: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The rendered mask (R,) and depth (R,) in metres of rays (metres, world frame) with no colour and
+        no gradients: SoftNeRF's accumulated weight (Eq. 1, 6 on the SDF at the section ends of the
+        hierarchical samples), TRBST's pixel value. f_k: (R, K) or (1, K). Several times cheaper than
+        `render_rays` (no SDF gradients, no colour decoder): the error maps and damage detection use it."""
+        fk = f_k.expand(rays_o.shape[0], -1)
+        if self.method == "trbst":
+            out = self.render_rays(rays_o, rays_d, fk, training=False)
+            return out.mask.clamp(0, 1), out.depth * self.norm.scale
+        o = self.norm.points(rays_o)
+        near, far = self.near_far(o, rays_d, self.cfg.render.box_margin)
+        field: KinematicSDFField = self.field  # type: ignore[assignment]
+
+        def sdf_fn(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+            return field.sdf(x, fk[idx])
+
+        z = sample_along_rays(sdf_fn, o, rays_d, near, far, self.cfg.render, training=False)
+        R, S = z.shape
+        pts = o[:, None, :] + rays_d[:, None, :] * z[..., None]
+        sdf = sdf_fn(pts.reshape(-1, 3), torch.arange(R, device=o.device).repeat_interleave(S)).reshape(R, S)
+        weights = transmittance_weights(section_alpha(sdf[:, :-1], sdf[:, 1:], field.inv_s()))
+        mask = weights.sum(dim=-1)
+        mid = 0.5 * (z[:, :-1] + z[:, 1:])
+        depth = (weights * mid).sum(dim=-1) / mask.clamp_min(1e-6)
+        return mask.clamp(0, 1), depth * self.norm.scale

@@ -186,13 +186,19 @@ class SelfModel:
         H, W = int(camera.height), int(camera.width)
         rows, cols = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
         pixels = torch.stack([cols.reshape(-1), rows.reshape(-1)], dim=-1).to(self.device)
-        out = self.render_pixels(camera, c[0], pixels, chunk=chunk)
+        out = self.render_pixels(camera, c[0], pixels, chunk=chunk, with_rgb=with_rgb)
         return {k: v.reshape(H, W, -1).squeeze(-1).cpu().numpy() for k, v in out.items()}
 
     def render_pixels(
-        self, camera: Any, cable_lengths: torch.Tensor, pixels: torch.Tensor, chunk: int = 4096
+        self,
+        camera: Any,
+        cable_lengths: torch.Tensor,
+        pixels: torch.Tensor,
+        chunk: int = 4096,
+        with_rgb: bool = True,
     ) -> dict[str, torch.Tensor]:
-        """Render the given pixels (N, 2) = (column, row), possibly fractional."""
+        """Render the given pixels (N, 2) = (column, row), possibly fractional. `with_rgb=False` renders
+        mask and depth only (no colour, no SDF gradients: several times faster) and returns no "rgb"."""
         dev = self.device
         c2w = torch.tensor(np.array(camera.c2w), dtype=torch.float32, device=dev)
         K = torch.tensor([camera.fx, camera.fy, camera.cx, camera.cy], dtype=torch.float32, device=dev)
@@ -202,9 +208,16 @@ class SelfModel:
                 torch.as_tensor(cable_lengths, device=dev).float().reshape(1, -1)
             )
             outs: dict[str, list[torch.Tensor]] = {"rgb": [], "mask": [], "depth": []}
+            if not with_rgb:
+                del outs["rgb"]
             for i in range(0, n, chunk):
                 px = pixels[i : i + chunk].to(dev)
                 o, d = pixel_rays(c2w.expand(px.shape[0], 4, 4), K.expand(px.shape[0], 4), px)
+                if not with_rgb:
+                    mask, depth = self.net.render_mask(o, d, f_k)
+                    outs["mask"].append(mask)
+                    outs["depth"].append(depth)
+                    continue
                 r = self.net.render_rays(o, d, f_k.expand(px.shape[0], -1), training=False)
                 outs["rgb"].append(r.rgb)
                 outs["mask"].append(r.mask.clamp(0.0, 1.0))

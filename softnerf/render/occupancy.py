@@ -2,6 +2,7 @@
 
   alpha_i = 1 - exp(-relu(o1_i)),  pixel = sum_i alpha_i * sigmoid(o0_i)   (no transmittance)
 with Q uniform samples per ray. The pixel is the predicted silhouette value, trained against the mask.
+`density` replaces relu (the default is softplus; see `TRBSTConfig.density_activation`).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ def render_occupancy(
     n_samples: int,
     training: bool,
     inside_box: Callable[[torch.Tensor], torch.Tensor],
+    density: Callable[[torch.Tensor], torch.Tensor] = torch.relu,
 ) -> RenderOutput:
     """`raw_fn(points (N,3), ray_index (N,)) -> (N, 2)` = (o0, o1)."""
     R = rays_o.shape[0]
@@ -41,7 +43,7 @@ def render_occupancy(
     pts = rays_o[:, None, :] + rays_d[:, None, :] * z[..., None]
     ray_index = torch.arange(R, device=z.device).repeat_interleave(n_samples)
     raw = raw_fn(pts.reshape(-1, 3), ray_index).reshape(R, n_samples, 2)
-    alpha = 1.0 - torch.exp(-torch.relu(raw[..., 1]))
+    alpha = 1.0 - torch.exp(-density(raw[..., 1]))
     value = torch.sigmoid(raw[..., 0])
     weights = alpha * value
     pixel = weights.sum(dim=-1)

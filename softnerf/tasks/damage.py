@@ -167,7 +167,7 @@ def frame_mask_error(
     device = getattr(model, "device", torch.device("cpu"))
     cables = torch.as_tensor(np.asarray(cable_lengths), dtype=torch.float32, device=device)
     with torch.no_grad():
-        out = model.render_pixels(cam, cables, pix.to(device))
+        out = model.render_pixels(cam, cables, pix.to(device), with_rgb=False)
     pred = out["mask"].detach().float().cpu().numpy().reshape(-1).clip(0.0, 1.0)
     return float(np.mean((pred - gt) ** 2))
 

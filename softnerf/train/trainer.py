@@ -26,7 +26,6 @@ import torch
 
 from softnerf.config import Config
 from softnerf.model.selfmodel import SelfModel
-from softnerf.render.neus import sample_along_rays, section_alpha, transmittance_weights
 from softnerf.render.rays import pixel_rays
 from softnerf.train.losses import color_loss, eikonal_loss, mask_loss, psnr
 from softnerf.train.samplers import ErrorGuidedPixelSampler, UniformPixelSampler
@@ -239,29 +238,8 @@ class Trainer:
             K = self.data.intrinsics[i].expand(n_pix, 4)
             o, d = pixel_rays(c2w, K, pix)
             f_k = self.net.kinematic_features(self.data.cable_lengths[i : i + 1].to(self.device))
-            out.append(self.mask_from_rays(o.to(self.device), d.to(self.device), f_k))
+            out.append(self.net.render_mask(o.to(self.device), d.to(self.device), f_k)[0])
         return torch.stack(out).cpu()
-
-    @torch.no_grad()
-    def mask_from_rays(self, rays_o: torch.Tensor, rays_d: torch.Tensor, f_k: torch.Tensor) -> torch.Tensor:
-        net = self.net
-        if net.method == "trbst":
-            return net.render_rays(
-                rays_o, rays_d, f_k.expand(rays_o.shape[0], -1), training=False
-            ).mask.clamp(0, 1)
-        o = net.norm.points(rays_o)
-        near, far = net.near_far(o, rays_d, self.cfg.render.box_margin)
-        fk = f_k.expand(o.shape[0], -1)
-
-        def sdf_fn(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-            return net.field.sdf(x, fk[idx])
-
-        z = sample_along_rays(sdf_fn, o, rays_d, near, far, self.cfg.render, training=False)
-        pts = o[:, None, :] + rays_d[:, None, :] * z[..., None]
-        R, S = z.shape
-        sdf = sdf_fn(pts.reshape(-1, 3), torch.arange(R, device=o.device).repeat_interleave(S)).reshape(R, S)
-        alpha = section_alpha(sdf[:, :-1], sdf[:, 1:], net.field.inv_s())
-        return transmittance_weights(alpha).sum(dim=-1)
 
     def refresh_error_maps(self, image_ids: torch.Tensor, batch: int = 64) -> None:
         for b0 in range(0, image_ids.shape[0], batch):
