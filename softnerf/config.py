@@ -57,6 +57,9 @@ class TRBSTConfig:
     # whole box starts near 0.2 rather than ~5 (64 samples without transmittance).
     density_activation: Literal["relu", "softplus"] = "softplus"
     init_density_bias: float = -5.0
+    # TRBST's silhouette MSE, or the BCE of Eq. 8 that SoftNeRF uses (ours: with the robot on ~1.5% of the
+    # pixels, MSE settles on an empty robot; the pixel is clamped to (0, 1) with a pass-through gradient)
+    mask_loss: Literal["mse", "bce"] = "bce"
 
 
 @dataclass

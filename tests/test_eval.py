@@ -457,3 +457,37 @@ def test_commands_evaluate_and_mesh(tmp_path, monkeypatch):
         commands.mesh(run, (0.04, 0.0), tmp_path / "m.obj")
     with pytest.raises(FileNotFoundError, match="run"):
         commands.mesh(tmp_path / "missing", (0.04, 0.0), out)
+
+
+def test_occupancy_level_calibration_recovers_the_level_at_the_true_surface(tmp_path):
+    from softnerf.config import tiny
+    from softnerf.eval.calibrate import calibrate_occupancy_level, set_occupancy_level
+    from softnerf.model import SelfModel
+
+    box = np.array([[-0.1, -0.1, -0.1], [0.1, 0.1, 0.1]])
+    cfg = tiny()
+    cfg.method = "trbst"
+    model = SelfModel.create(cfg, box, np.array([[0.15, 0.2]] * 4), device="cpu")
+    # occupancy falling linearly with the radius (normalised units): 0.4 at the sphere r = 0.5
+    model.net.field.occupancy = lambda x, f_k: (0.8 * (1.0 - x.norm(dim=-1))).clamp(0.0, 1.0)
+    radius = 0.5 * 0.1
+    path = tmp_path / "sphere.ply"
+    trimesh.creation.icosphere(subdivisions=4, radius=radius).export(path)
+
+    class Data:
+        root = tmp_path
+
+        def configs(self, split):
+            return {0: np.full(4, 0.17), 1: np.full(4, 0.18)} if split == "train" else {}
+
+        def mesh_path(self, c):
+            return path
+
+    found = calibrate_occupancy_level(model, Data(), configs=2, points=8000)
+    assert found["level"] == pytest.approx(0.4, abs=0.05) and found["iou"] > 0.95
+    set_occupancy_level(model, found["level"])
+    mesh = model.mesh(np.full(4, 0.17), resolution=48)
+    assert np.linalg.norm(mesh.vertices, axis=1).mean() == pytest.approx(radius, rel=0.08)
+    with pytest.raises(ValueError, match="no ground-truth meshes"):
+        Data.mesh_path = lambda self, c: None
+        calibrate_occupancy_level(model, Data())

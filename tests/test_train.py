@@ -107,3 +107,19 @@ def test_bad_input_is_refused_and_nothing_is_overwritten(tiny_data, tmp_path):
     three = SelfModel.create(cfg, dataset.scene_box, dataset.cable_length_range[:3], device="cpu")
     with pytest.raises(ValueError, match="cables"):
         Trainer(cfg, dataset, model=three, device="cpu", progress=False)
+
+
+def test_silhouette_bce_gradients_act_where_they_must():
+    from softnerf.train.losses import silhouette_loss
+
+    pixel = torch.tensor([0.0, 0.5, 1.7, 0.0, 0.5, 1.7], requires_grad=True)
+    mask = torch.tensor([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
+    silhouette_loss(pixel, mask, "bce").backward()
+    g = pixel.grad
+    assert g[0] < 0 and g[1] < 0  # robot rays below 1 are pushed up, even from zero
+    assert g[2] == 0  # a robot ray above 1 is left alone
+    assert g[3] >= 0 and g[4] > 0 and g[5] > 0  # background rays are pushed down, even above 1
+    mse = silhouette_loss(pixel.detach(), mask, "mse")
+    assert mse == pytest.approx(float(((pixel.detach() - mask) ** 2).mean()))
+    with pytest.raises(ValueError, match="mask_loss"):
+        silhouette_loss(pixel, mask, "l1")

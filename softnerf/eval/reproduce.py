@@ -63,6 +63,7 @@ import trimesh
 
 from softnerf.config import Config
 from softnerf.config import preset as make_preset
+from softnerf.eval.calibrate import calibrate_if_possible
 from softnerf.eval.metrics import (
     DEFAULT_POINTS,
     MESH_KEYS,
@@ -321,6 +322,7 @@ class CurveRecorder:
         total: int,
     ):
         self.configs = [int(c) for c in configs]
+        self.dataset = dataset
         self.lengths = dataset.configs("test")
         self.resolution = resolution
         self.n_points = n_points
@@ -359,6 +361,7 @@ class CurveRecorder:
     def record(self, iteration: int, model: Any, step_seconds: float) -> dict[str, Any]:
         t = time.perf_counter()
         seconds = 0.0 if self._t0 is None else t - self._t0 - self.eval_seconds
+        level = calibrate_if_possible(model, self.dataset, configs=2, points=10_000)
         mean, failed = self.measure(model)
         point = {
             "iter": int(iteration),
@@ -367,6 +370,8 @@ class CurveRecorder:
             **{k: _strict(mean[k]) for k in MESH_KEYS},
             "failed": failed,
         }
+        if level is not None:
+            point["occupancy_level"] = level["level"]
         self.points.append(point)
         if self._t0 is not None:
             self.eval_seconds += time.perf_counter() - t
@@ -445,6 +450,9 @@ def train_method(
     train_seconds = time.perf_counter() - t1 - recorder.eval_seconds
     summary = training_summary(trainer)
     model.meta["train_error"] = summary
+    level = calibrate_if_possible(model, dataset)  # TRBST: the level of its shape, on train meshes
+    if level is not None:
+        model.meta["occupancy_level"] = level
     model.save(run / "model.pt")
     _write_json(run / "summary.json", summary)
 
@@ -482,6 +490,7 @@ def train_method(
         "curve": recorder.points,
         "metrics": _read_json(metrics_file)["mean"],  # the very numbers of metrics.json
         "failed_configs": failed,
+        "occupancy_level": level,
     }
     _write_json(run / "reproduce.json", record)
     return record

@@ -27,7 +27,7 @@ import torch
 from softnerf.config import Config
 from softnerf.model.selfmodel import SelfModel
 from softnerf.render.rays import pixel_rays
-from softnerf.train.losses import color_loss, eikonal_loss, mask_loss, psnr
+from softnerf.train.losses import color_loss, eikonal_loss, mask_loss, psnr, silhouette_loss
 from softnerf.train.samplers import ErrorGuidedPixelSampler, UniformPixelSampler
 from softnerf.utils import atomic_write, atomic_write_text, resolve_device, setup_cpu
 
@@ -203,8 +203,8 @@ class Trainer:
             batch["rays_o"], batch["rays_d"], f_k, training=True,
             cos_anneal_ratio=min(1.0, it / max(1, t.cos_anneal_iters)), gradient=t.eikonal, fd_eps=t.fd_eps,
         )  # fmt: skip
-        if self.net.method == "trbst":  # TRBST: silhouette MSE only
-            l_mask = ((out.mask - batch["mask"]) ** 2).mean()
+        if self.net.method == "trbst":  # TRBST: the silhouette only
+            l_mask = silhouette_loss(out.mask, batch["mask"], self.cfg.trbst.mask_loss)
             l_color = l_eik = torch.zeros((), device=self.device)
             loss = l_mask
         else:
@@ -400,6 +400,12 @@ def train_run(
     model = trainer.train()
     summary = training_summary(trainer)
     model.meta["train_error"] = summary
+    from softnerf.eval.calibrate import calibrate_if_possible
+
+    level = calibrate_if_possible(model, dataset)  # TRBST on simulated data: its shape's level
+    if level is not None:
+        model.meta["occupancy_level"] = level
+        print(f"TRBST occupancy level {level['level']:.3g} (inside IoU {level['iou']:.3f} on train meshes)")
     model.save(out / "model.pt")
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     return model
