@@ -52,6 +52,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=15)
     parser.add_argument("--refine-steps", type=int, default=100)
     parser.add_argument("--points", type=int, default=32)
+    parser.add_argument("--inside-floor", type=float, default=None, help="PlanConfig.inside_floor (m)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     parser.add_argument("--device", default="auto")
@@ -78,6 +79,7 @@ def main() -> None:
         samples=args.samples,
         rounds=args.rounds,
         refine_steps=args.refine_steps,
+        inside_floor=args.inside_floor,
         seed=args.seed,
     )
     rows = []
@@ -94,7 +96,9 @@ def main() -> None:
         query = np.concatenate(
             [result.points, beyond_tip_points(result.points, cfg.tip_clearance, cfg.tip_points)]
         )
-        true_score = float(plan_score(model.sdf(query, cables), cfg.outside_weight, cfg.tip_points))
+        true_score = float(
+            plan_score(model.sdf(query, cables), cfg.outside_weight, cfg.tip_points, cfg.inside_floor)
+        )
         row = {
             "config": config,
             "tip_error_mm": report["tip_error_mm"],

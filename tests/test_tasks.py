@@ -133,6 +133,10 @@ def test_plan_score_definition():
     # the plain sum of SDF is what is left when every point is inside and nothing past the tip is
     inside = np.array([-0.004, -0.002, -0.003, 0.0])
     assert plan_score(inside, 10.0) == pytest.approx(inside.sum() / 4)
+    # a floor: body points deeper than it gain nothing more
+    floored = (-0.003 - 0.002 - 0.003 + 0.0) / 4
+    assert plan_score(inside, 10.0, inside_floor=0.003) == pytest.approx(floored)
+    assert float(plan_score(torch.tensor(inside), 10.0, inside_floor=0.003)) == pytest.approx(floored, rel=1e-6)
 
 
 def test_plan_recovers_the_cable_lengths_of_an_analytic_trunk():

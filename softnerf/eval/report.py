@@ -310,6 +310,16 @@ def render_report(results: Mapping[str, Any]) -> str:
             + ".",
             "",
         ]
+    level = results["methods"].get("trbst", {}).get("occupancy_level")
+    if level:
+        lines += [
+            f"TRBST's shape is its occupancy level set at {level['level']:.3g}, the level with the best "
+            f"inside-IoU ({level['iou']:.3f}) on {len(level['configs'])} training configurations' meshes "
+            "(`softnerf.eval.calibrate`; the Fig. 4 points calibrate it the same way on 2). TRBST runs here "
+            "with two changes of ours, without which it learned nothing at this budget: softplus for relu "
+            "in its density, and the BCE silhouette loss of Eq. 8 for its MSE (`TRBSTConfig`).",
+            "",
+        ]
     lines += ["## What the numbers say", "", *comparisons(results), ""]
     lines += [
         "## Training budget and measured times",

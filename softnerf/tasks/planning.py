@@ -82,6 +82,7 @@ class PlanConfig:
         outside_weight: w of the score, the cost of a point outside the body relative to one inside.
         tip_clearance: the points beyond the tip, which should be outside the body, reach this far (m).
         tip_points: how many points beyond the tip (0: none, the paper's score).
+        inside_floor: body points deeper inside than this (m) gain nothing more (None: no floor).
         elites: rounds >= 1 perturb each of the best `elites` sets found so far (samples / elites
             perturbations each); 1 is the paper's "keep the best, perturb it". A few elites keep the
             search from settling in the first basin it finds.
@@ -101,6 +102,7 @@ class PlanConfig:
     outside_weight: float = 10.0
     tip_clearance: float = 0.002
     tip_points: int = 2
+    inside_floor: float | None = None
     elites: int = 8
     refine_steps: int = 100
     refine_lr: float = 0.02
@@ -382,19 +384,23 @@ def load_centerline(path: str | Path) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------- the score
-def plan_score(sdf: Any, outside_weight: float = 10.0, beyond: int = 0) -> Any:
+def plan_score(
+    sdf: Any, outside_weight: float = 10.0, beyond: int = 0, inside_floor: float | None = None
+) -> Any:
     """Score per cable set (metres, module docstring) from SDF values (..., K + beyond): the K target
-    points, then `beyond` points past the tip. Works on numpy arrays and torch tensors (differentiably)."""
+    points, then `beyond` points past the tip. Works on numpy arrays and torch tensors (differentiably).
+    `inside_floor` (m): a body point deeper inside than this gains nothing more (None: no floor)."""
     w = outside_weight
+    lo = -math.inf if inside_floor is None else -float(inside_floor)
     if isinstance(sdf, torch.Tensor):
         on, off = sdf[..., : sdf.shape[-1] - beyond], sdf[..., sdf.shape[-1] - beyond :]
         body, tip = on[..., :-1], on[..., -1]
-        total = (body.clamp(max=0.0) + w * body.clamp(min=0.0)).sum(dim=-1) + w * tip.abs()
+        total = (body.clamp(min=lo, max=0.0) + w * body.clamp(min=0.0)).sum(dim=-1) + w * tip.abs()
         return (total + w * (-off).clamp(min=0.0).sum(dim=-1)) / on.shape[-1]
     s = np.asarray(sdf, dtype=np.float64)
     on, off = s[..., : s.shape[-1] - beyond], s[..., s.shape[-1] - beyond :]
     body, tip = on[..., :-1], on[..., -1]
-    total = (np.minimum(body, 0.0) + w * np.maximum(body, 0.0)).sum(axis=-1) + w * np.abs(tip)
+    total = (np.clip(body, lo, 0.0) + w * np.maximum(body, 0.0)).sum(axis=-1) + w * np.abs(tip)
     return (total + w * np.maximum(-off, 0.0).sum(axis=-1)) / on.shape[-1]
 
 
@@ -409,7 +415,7 @@ def _stats(sdf: np.ndarray, cables: np.ndarray, cfg: PlanConfig) -> dict[str, An
     on = sdf[: sdf.shape[-1] - cfg.tip_points]
     return {
         "cable_lengths": [float(v) for v in cables],
-        "score": float(plan_score(sdf, cfg.outside_weight, cfg.tip_points)),
+        "score": float(plan_score(sdf, cfg.outside_weight, cfg.tip_points, cfg.inside_floor)),
         "sdf_sum": float(np.sum(on)),
         "max_sdf": float(np.max(on)),
     }
@@ -472,7 +478,7 @@ def plan(
             u[: len(elite_u)] = elite_u  # the elites themselves stay in every round
         sdf = np.asarray(model.sdf(query, lo + u * width), dtype=np.float64)  # (samples, K + J), one call
         evaluations += cfg.samples
-        scores = plan_score(sdf, cfg.outside_weight, cfg.tip_points)
+        scores = plan_score(sdf, cfg.outside_weight, cfg.tip_points, cfg.inside_floor)
         order = np.argsort(scores, kind="stable")[: cfg.elites]
         elite_u = u[order].copy()
         i = int(order[0])
@@ -557,7 +563,7 @@ def refine(
     for step in range(cfg.refine_steps):
         with torch.enable_grad():
             sdf = model.sdf(p, (lo_t + u * width_t)[None])[0]
-            score = plan_score(sdf, cfg.outside_weight, cfg.tip_points)
+            score = plan_score(sdf, cfg.outside_weight, cfg.tip_points, cfg.inside_floor)
             if score.item() < best_score:
                 best_score = score.item()
                 best_u = u.detach().cpu().numpy().astype(np.float64)
