@@ -502,9 +502,11 @@ def _method_seconds(record: dict[str, Any]) -> float:
 
 
 def _settings(config: dict[str, Any]) -> dict[str, Any]:
-    """A config without what cannot change the result (the CPU thread count)."""
+    """A config without what cannot change the result: the CPU thread count, and the other method's
+    section (`trbst` for SoftNeRF, `field` for TRBST)."""
     out = copy.deepcopy(config)
     out.get("train", {}).pop("threads", None)
+    out.pop("trbst" if out.get("method", "softnerf") == "softnerf" else "field", None)
     return out
 
 

@@ -136,8 +136,10 @@ class SelfModelNet(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The rendered mask (R,) and depth (R,) in metres of rays (metres, world frame) with no colour and
         no gradients: SoftNeRF's accumulated weight (Eq. 1, 6 on the SDF at the section ends of the
-        hierarchical samples), TRBST's pixel value. f_k: (R, K) or (1, K). Several times cheaper than
-        `render_rays` (no SDF gradients, no colour decoder): the error maps and damage detection use it."""
+        hierarchical samples), TRBST's pixel value. f_k: (R, K) or (1, K). No SDF gradients and
+        no colour decoder, but the SDF-only sample search is the same as `render_rays`' and dominates:
+        1.2-1.4x faster measured (`fast` preset, 10k rays). The error maps, evaluation and damage
+        detection use it."""
         fk = f_k.expand(rays_o.shape[0], -1)
         if self.method == "trbst":
             out = self.render_rays(rays_o, rays_d, fk, training=False)

@@ -198,7 +198,8 @@ class SelfModel:
         with_rgb: bool = True,
     ) -> dict[str, torch.Tensor]:
         """Render the given pixels (N, 2) = (column, row), possibly fractional. `with_rgb=False` renders
-        mask and depth only (no colour, no SDF gradients: several times faster) and returns no "rgb"."""
+        mask and depth only (no colour, no SDF gradients; 1.2-1.4x faster with the `fast` preset, whose
+        SDF-only sample search dominates) and returns no "rgb"."""
         dev = self.device
         c2w = torch.tensor(np.array(camera.c2w), dtype=torch.float32, device=dev)
         K = torch.tensor([camera.fx, camera.fy, camera.cx, camera.cy], dtype=torch.float32, device=dev)
