@@ -136,7 +136,9 @@ def test_plan_score_definition():
     # a floor: body points deeper than it gain nothing more
     floored = (-0.003 - 0.002 - 0.003 + 0.0) / 4
     assert plan_score(inside, 10.0, inside_floor=0.003) == pytest.approx(floored)
-    assert float(plan_score(torch.tensor(inside), 10.0, inside_floor=0.003)) == pytest.approx(floored, rel=1e-6)
+    assert float(plan_score(torch.tensor(inside), 10.0, inside_floor=0.003)) == pytest.approx(
+        floored, rel=1e-6
+    )
 
 
 def test_plan_recovers_the_cable_lengths_of_an_analytic_trunk():
