@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import os
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import numpy as np
 import torch
 
 
@@ -68,3 +69,12 @@ def keep_denormals() -> Iterator[None]:
     finally:
         if flushed:
             torch.set_flush_denormal(True)
+
+
+def pick_evenly(items: Iterable[int], n: int) -> list[int]:
+    """`n` items evenly spaced over the sorted `items` (all of them if there are fewer)."""
+    items = sorted(int(i) for i in items)
+    if n >= len(items):
+        return items
+    idx = np.unique(np.linspace(0, len(items) - 1, n).round().astype(int))
+    return [items[i] for i in idx]

@@ -15,14 +15,20 @@ from __future__ import annotations
 
 import copy
 import logging
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 import trimesh
 
+from softnerf.utils import pick_evenly
+
 log = logging.getLogger(__name__)
 
+# the cheaper calibration of every Fig. 4 point (`softnerf.eval.reproduce.CurveRecorder`)
+CURVE_CONFIGS = 2
+CURVE_POINTS = 10_000
 CANDIDATE_LEVELS = np.concatenate([np.geomspace(0.005, 0.1, 14, endpoint=False), np.linspace(0.1, 0.95, 18)])
 
 
@@ -46,6 +52,77 @@ def sample_labelled_points(
     return pts, mesh.contains(pts)
 
 
+@dataclass(frozen=True)
+class LabelledPoints:
+    """Points (metres) near and around the ground-truth meshes of some configurations, with their
+    inside/outside labels: what a calibration scores a model on. They depend on the data only, so one
+    set serves every calibration of a run (`CurveRecorder` keeps one)."""
+
+    configs: list[int]
+    cable_lengths: list[np.ndarray]
+    points: list[np.ndarray]
+    inside: np.ndarray  # all configurations' labels, concatenated
+
+
+def configs_with_meshes(dataset: Any, split: str = "train") -> list[int]:
+    """The configurations of a split that have a ground-truth mesh, sorted."""
+    return [c for c in sorted(dataset.configs(split)) if dataset.mesh_path(c) is not None]
+
+
+def labelled_points(
+    dataset: Any,
+    box: np.ndarray,
+    split: str = "train",
+    configs: int = 4,
+    points: int = 20_000,
+    uniform: float = 0.3,
+    noise: float = 0.005,
+    seed: int = 0,
+) -> LabelledPoints:
+    """`points` labelled points for each of `configs` configurations of `split` (evenly spaced).
+
+    Raises:
+        ValueError: the split has no ground-truth meshes.
+    """
+    with_mesh = configs_with_meshes(dataset, split)
+    if not with_mesh:
+        raise ValueError(f"{dataset.root}: the {split} split has no ground-truth meshes to calibrate on")
+    pick = pick_evenly(with_mesh, configs)
+    lengths = dataset.configs(split)
+    rng = np.random.default_rng(seed)
+    pts, inside = [], []
+    for c in pick:
+        mesh = trimesh.load(dataset.mesh_path(c), force="mesh", process=False)
+        p, ins = sample_labelled_points(mesh, np.asarray(box), points, rng, uniform, noise)
+        pts.append(p.astype(np.float32))
+        inside.append(ins)
+    return LabelledPoints(pick, [np.asarray(lengths[c]) for c in pick], pts, np.concatenate(inside))
+
+
+def best_level(model: Any, samples: LabelledPoints, levels: np.ndarray = CANDIDATE_LEVELS) -> dict[str, Any]:
+    """The occupancy level of a TRBST `SelfModel` with the best inside-IoU on `samples`.
+    Returns {"level", "iou", "configs"}; the model is not changed.
+
+    Raises:
+        ValueError: the model is not an occupancy model.
+    """
+    if getattr(model, "method", None) != "trbst":
+        raise ValueError(f"calibrate_occupancy_level: needs a TRBST model, got method {model.method!r}")
+    level0 = float(model.net.cfg.trbst.occupancy_threshold)
+    with torch.no_grad():
+        sdf = [
+            np.asarray(model.sdf(p, c), dtype=np.float64)
+            for p, c in zip(samples.points, samples.cable_lengths)
+        ]
+    values = level0 - np.concatenate(sdf)  # TRBST's sdf is level - occupancy
+    iou = level_iou(values, samples.inside, np.asarray(levels))
+    best = int(np.argmax(iou))
+    if iou[best] == 0.0:
+        log.warning("calibrate_occupancy_level: the field is empty at every level; keeping %g", level0)
+        return {"level": level0, "iou": 0.0, "configs": samples.configs}
+    return {"level": float(levels[best]), "iou": float(iou[best]), "configs": samples.configs}
+
+
 def calibrate_occupancy_level(
     model: Any,
     dataset: Any,
@@ -65,28 +142,8 @@ def calibrate_occupancy_level(
     """
     if getattr(model, "method", None) != "trbst":
         raise ValueError(f"calibrate_occupancy_level: needs a TRBST model, got method {model.method!r}")
-    all_configs = dataset.configs(split)
-    with_mesh = [c for c in sorted(all_configs) if dataset.mesh_path(c) is not None]
-    if not with_mesh:
-        raise ValueError(f"{dataset.root}: the {split} split has no ground-truth meshes to calibrate on")
-    pick = [with_mesh[i] for i in np.unique(np.linspace(0, len(with_mesh) - 1, configs).round().astype(int))]
-    rng = np.random.default_rng(seed)
-    level0 = float(model.net.cfg.trbst.occupancy_threshold)
-    values, inside = [], []
-    for c in pick:
-        mesh = trimesh.load(dataset.mesh_path(c), force="mesh", process=False)
-        pts, ins = sample_labelled_points(mesh, np.asarray(model.scene_box), points, rng, uniform, noise)
-        with torch.no_grad():
-            sdf = np.asarray(model.sdf(pts.astype(np.float32), all_configs[c]), dtype=np.float64)
-        values.append(level0 - sdf)  # TRBST's sdf is level - occupancy
-        inside.append(ins)
-    v, ins = np.concatenate(values), np.concatenate(inside)
-    iou = level_iou(v, ins, np.asarray(levels))
-    best = int(np.argmax(iou))
-    if iou[best] == 0.0:
-        log.warning("calibrate_occupancy_level: the field is empty at every level; keeping %g", level0)
-        return {"level": level0, "iou": 0.0, "configs": pick}
-    return {"level": float(levels[best]), "iou": float(iou[best]), "configs": pick}
+    samples = labelled_points(dataset, model.scene_box, split, configs, points, uniform, noise, seed)
+    return best_level(model, samples, levels)
 
 
 def set_occupancy_level(model: Any, level: float) -> None:
@@ -98,13 +155,18 @@ def set_occupancy_level(model: Any, level: float) -> None:
     model.net.cfg = cfg
 
 
-def calibrate_if_possible(model: Any, dataset: Any, **kwargs: Any) -> dict[str, Any] | None:
+def calibrate_if_possible(
+    model: Any, dataset: Any, samples: LabelledPoints | None = None, **kwargs: Any
+) -> dict[str, Any] | None:
     """Calibrate and set the level of a TRBST model when the dataset's training split has ground-truth
-    meshes (simulated data); None (and the level unchanged) otherwise or for a SoftNeRF model."""
+    meshes (simulated data); None (and the level unchanged) otherwise or for a SoftNeRF model.
+    `samples`: labelled points drawn before (else drawn now with `kwargs`, see `labelled_points`)."""
     if getattr(model, "method", None) != "trbst":
         return None
-    if not any(dataset.mesh_path(c) is not None for c in dataset.configs("train")):
-        return None
-    found = calibrate_occupancy_level(model, dataset, **kwargs)
+    if samples is None:
+        if not configs_with_meshes(dataset, "train"):
+            return None
+        samples = labelled_points(dataset, model.scene_box, "train", **kwargs)
+    found = best_level(model, samples)
     set_occupancy_level(model, found["level"])
     return found

@@ -17,6 +17,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from softnerf.eval.calibrate import CURVE_CONFIGS
 from softnerf.utils import atomic_write_text
 
 METHOD_LABELS = {
@@ -315,7 +316,8 @@ def render_report(results: Mapping[str, Any]) -> str:
         lines += [
             f"TRBST's shape is its occupancy level set at {level['level']:.3g}, the level with the best "
             f"inside-IoU ({level['iou']:.3f}) on {len(level['configs'])} training configurations' meshes "
-            "(`softnerf.eval.calibrate`; the Fig. 4 points calibrate it the same way on 2). TRBST runs here "
+            f"(`softnerf.eval.calibrate`; the Fig. 4 points calibrate it the same way on {CURVE_CONFIGS}). "
+            "TRBST runs here "
             "with two changes of ours, without which it learned nothing at this budget: softplus for relu "
             "in its density, and the BCE silhouette loss of Eq. 8 for its MSE (`TRBSTConfig`).",
             "",

@@ -63,7 +63,13 @@ import trimesh
 
 from softnerf.config import Config
 from softnerf.config import preset as make_preset
-from softnerf.eval.calibrate import calibrate_if_possible
+from softnerf.eval.calibrate import (
+    CURVE_CONFIGS,
+    CURVE_POINTS,
+    calibrate_if_possible,
+    configs_with_meshes,
+    labelled_points,
+)
 from softnerf.eval.metrics import (
     DEFAULT_POINTS,
     MESH_KEYS,
@@ -73,7 +79,7 @@ from softnerf.eval.metrics import (
     sample_surface,
 )
 from softnerf.eval.report import command_line, label, machine_info, write_report
-from softnerf.utils import atomic_write_text, resolve_device
+from softnerf.utils import atomic_write_text, pick_evenly, resolve_device
 
 log = logging.getLogger(__name__)
 
@@ -323,6 +329,7 @@ class CurveRecorder:
     ):
         self.configs = [int(c) for c in configs]
         self.dataset = dataset
+        self.calibration_points = None  # TRBST: labelled points drawn at the first record, then reused
         self.lengths = dataset.configs("test")
         self.resolution = resolution
         self.n_points = n_points
@@ -361,7 +368,15 @@ class CurveRecorder:
     def record(self, iteration: int, model: Any, step_seconds: float) -> dict[str, Any]:
         t = time.perf_counter()
         seconds = 0.0 if self._t0 is None else t - self._t0 - self.eval_seconds
-        level = calibrate_if_possible(model, self.dataset, configs=2, points=10_000)
+        if (
+            self.calibration_points is None
+            and getattr(model, "method", None) == "trbst"
+            and configs_with_meshes(self.dataset)
+        ):
+            self.calibration_points = labelled_points(
+                self.dataset, model.scene_box, configs=CURVE_CONFIGS, points=CURVE_POINTS
+            )
+        level = calibrate_if_possible(model, self.dataset, samples=self.calibration_points)
         mean, failed = self.measure(model)
         point = {
             "iter": int(iteration),
@@ -382,15 +397,6 @@ class CurveRecorder:
         if it % self.every == 0 or it == self.total:
             if not self.points or self.points[-1]["iter"] != it:
                 self.record(it, trainer.model, trainer.elapsed)
-
-
-def pick_evenly(items: Sequence[int], n: int) -> list[int]:
-    """`n` items evenly spaced over the sorted `items` (all of them if there are fewer)."""
-    items = sorted(int(i) for i in items)
-    if n >= len(items):
-        return items
-    idx = np.unique(np.linspace(0, len(items) - 1, n).round().astype(int))
-    return [items[i] for i in idx]
 
 
 # ---------------------------------------------------------------- one method

@@ -208,9 +208,8 @@ class SelfModel:
             f_k = self.net.kinematic_features(
                 torch.as_tensor(cable_lengths, device=dev).float().reshape(1, -1)
             )
-            outs: dict[str, list[torch.Tensor]] = {"rgb": [], "mask": [], "depth": []}
-            if not with_rgb:
-                del outs["rgb"]
+            keys = ("rgb", "mask", "depth") if with_rgb else ("mask", "depth")
+            outs: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
             for i in range(0, n, chunk):
                 px = pixels[i : i + chunk].to(dev)
                 o, d = pixel_rays(c2w.expand(px.shape[0], 4, 4), K.expand(px.shape[0], 4), px)
