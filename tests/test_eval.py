@@ -461,7 +461,7 @@ def test_commands_evaluate_and_mesh(tmp_path, monkeypatch):
 
 def test_occupancy_level_calibration_recovers_the_level_at_the_true_surface(tmp_path):
     from softnerf.config import tiny
-    from softnerf.eval.calibrate import calibrate_occupancy_level, set_occupancy_level
+    from softnerf.eval.calibrate import best_level, labelled_points, set_occupancy_level
     from softnerf.model import SelfModel
 
     box = np.array([[-0.1, -0.1, -0.1], [0.1, 0.1, 0.1]])
@@ -483,11 +483,11 @@ def test_occupancy_level_calibration_recovers_the_level_at_the_true_surface(tmp_
         def mesh_path(self, c):
             return path
 
-    found = calibrate_occupancy_level(model, Data(), configs=2, points=8000)
+    found = best_level(model, labelled_points(Data(), model.scene_box, configs=2, points=8000))
     assert found["level"] == pytest.approx(0.4, abs=0.05) and found["iou"] > 0.95
     set_occupancy_level(model, found["level"])
     mesh = model.mesh(np.full(4, 0.17), resolution=48)
     assert np.linalg.norm(mesh.vertices, axis=1).mean() == pytest.approx(radius, rel=0.08)
     with pytest.raises(ValueError, match="no ground-truth meshes"):
         Data.mesh_path = lambda self, c: None
-        calibrate_occupancy_level(model, Data())
+        labelled_points(Data(), model.scene_box)

@@ -107,7 +107,7 @@ def best_level(model: Any, samples: LabelledPoints, levels: np.ndarray = CANDIDA
         ValueError: the model is not an occupancy model.
     """
     if getattr(model, "method", None) != "trbst":
-        raise ValueError(f"calibrate_occupancy_level: needs a TRBST model, got method {model.method!r}")
+        raise ValueError(f"best_level: needs a TRBST model, got method {model.method!r}")
     level0 = float(model.net.cfg.trbst.occupancy_threshold)
     with torch.no_grad():
         sdf = [
@@ -118,32 +118,9 @@ def best_level(model: Any, samples: LabelledPoints, levels: np.ndarray = CANDIDA
     iou = level_iou(values, samples.inside, np.asarray(levels))
     best = int(np.argmax(iou))
     if iou[best] == 0.0:
-        log.warning("calibrate_occupancy_level: the field is empty at every level; keeping %g", level0)
+        log.warning("best_level: the field is empty at every level; keeping %g", level0)
         return {"level": level0, "iou": 0.0, "configs": samples.configs}
     return {"level": float(levels[best]), "iou": float(iou[best]), "configs": samples.configs}
-
-
-def calibrate_occupancy_level(
-    model: Any,
-    dataset: Any,
-    split: str = "train",
-    configs: int = 4,
-    points: int = 20_000,
-    uniform: float = 0.3,
-    noise: float = 0.005,
-    seed: int = 0,
-    levels: np.ndarray = CANDIDATE_LEVELS,
-) -> dict[str, Any]:
-    """The occupancy level with the best inside-IoU on `configs` configurations of `split` (evenly
-    spaced), for a TRBST `SelfModel`. Returns {"level", "iou", "configs"}; the model is not changed.
-
-    Raises:
-        ValueError: the model is not an occupancy model, or the split has no ground-truth meshes.
-    """
-    if getattr(model, "method", None) != "trbst":
-        raise ValueError(f"calibrate_occupancy_level: needs a TRBST model, got method {model.method!r}")
-    samples = labelled_points(dataset, model.scene_box, split, configs, points, uniform, noise, seed)
-    return best_level(model, samples, levels)
 
 
 def set_occupancy_level(model: Any, level: float) -> None:
