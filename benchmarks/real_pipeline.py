@@ -11,6 +11,9 @@ Stages (each timed):
   5. Fig. 8: mask MSE / IoU on the held-out actuation, against the exact masks (and, for the imported
      models, against the colour-keyed input masks), and pictures of predicted vs input masks.
 
+`--reuse` keeps what a killed run finished: a complete capture and import in --work are used as they are,
+and a training with a checkpoint resumes (`softnerf train --resume`), one with a model is loaded.
+
 The paper's scale is `--actuations 21 --video-frames 88 --frames 22 --width 1024 --height 576` (hours on a
 2-core CPU). Prints a table; writes JSON to --out and pictures to --pictures.
 
@@ -76,7 +79,10 @@ def true_dataset(imported: Path, capture: Path, out: Path) -> Path:
     return out
 
 
-def train(data: Path, out: Path, method: str, preset: str, iters: int | None, threads: int) -> Any:
+def train(
+    data: Path, out: Path, method: str, preset: str, iters: int | None, threads: int, reuse: bool
+) -> Any:
+    from softnerf import SelfModel
     from softnerf.config import preset as make_preset
     from softnerf.train.trainer import train_run
 
@@ -87,6 +93,10 @@ def train(data: Path, out: Path, method: str, preset: str, iters: int | None, th
     cfg.train.threads = threads
     # Real captures: the background is a textured room the model does not hold; colour only on the robot.
     cfg.train.color_loss_in_mask_only = True
+    if reuse and (out / "model.pt").exists():
+        return SelfModel.load(out)
+    if reuse and (out / "checkpoints" / "last.pt").exists():
+        return train_run(data, out, cfg, device="auto", resume=True, progress=False)
     if out.exists():
         shutil.rmtree(out)
     return train_run(data, out, cfg, device="auto", progress=False)
@@ -187,6 +197,7 @@ def main() -> None:
     ap.add_argument("--first-octave", type=int, default=-1, help="SIFT first octave (0 = faster)")
     ap.add_argument("--threads", type=int, default=1, help="CPU threads for SfM and training")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--reuse", action="store_true", help="keep a finished capture/import, resume trainings")
     ap.add_argument("--work", type=Path, default=Path("runs/real_pipeline"))
     ap.add_argument("--out", type=Path, default=Path("benchmarks/real_pipeline.json"))
     ap.add_argument("--pictures", type=Path, default=Path("docs/results/real_pipeline"))
@@ -215,9 +226,17 @@ def main() -> None:
         phone=PhoneCamera(width=args.width, height=args.height, k1=args.k1),
         seed=args.seed,
     )
-    with _timed("capture", times):
-        simulate_capture(capture, settings, overwrite=True, progress=False)
-    names = load_capture_truth(capture).names
+    if args.reuse and (capture / "cables.csv").exists():
+        names = load_capture_truth(capture).names
+        if len(names) != args.actuations:
+            raise SystemExit(
+                f"{capture}: --reuse: {len(names)} actuations there, --actuations {args.actuations}"
+            )
+        print(f"[capture] reused {capture}", flush=True)
+    else:
+        with _timed("capture", times):
+            simulate_capture(capture, settings, overwrite=True, progress=False)
+        names = load_capture_truth(capture).names
     imported = work / "imported"
     options = ImportOptions(
         frames=args.frames,
@@ -225,8 +244,11 @@ def main() -> None:
         overwrite=True,
         sfm=SfMOptions(threads=args.threads, first_octave=args.first_octave),
     )
-    with _timed("import", times):
-        import_capture(imported, capture / "cables.csv", capture / "videos", options)
+    if args.reuse and (imported / "transforms.json").exists():
+        print(f"[import] reused {imported}", flush=True)
+    else:
+        with _timed("import", times):
+            import_capture(imported, capture / "cables.csv", capture / "videos", options)
     ds = load_dataset(imported)
     truth = load_capture_truth(capture)
     err = pose_errors(ds, truth)
@@ -263,15 +285,19 @@ def main() -> None:
                     "softnerf_true needs --k1 0 (its images are the imported, undistorted frames)"
                 )
             if true_data is None:
-                true_data = true_dataset(imported, capture, work / "true")
+                true_data = work / "true"
+                if not (args.reuse and (true_data / "transforms.json").exists()):
+                    true_dataset(imported, capture, true_data)
             data, kind = true_data, "softnerf"
         else:
             data, kind = imported, method
         with _timed(f"train {method}", times):
-            model = train(data, work / f"run_{method}", kind, args.preset, args.iters, args.threads)
+            model = train(
+                data, work / f"run_{method}", kind, args.preset, args.iters, args.threads, args.reuse
+            )
         with _timed(f"eval {method}", times):
             metrics, pics = held_out_masks(model, data, capture, args.eval_scale)
-        metrics["train_seconds"] = times[f"train {method}"]
+        metrics["train_seconds"] = model.meta.get("train_seconds")  # step time, also over resumes
         metrics["iterations"] = model.meta.get("iterations")
         results[method] = metrics
         pictures[method] = pics

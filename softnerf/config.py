@@ -22,6 +22,9 @@ class HashGridConfig:
     base_resolution: int = 32  # R_min = 2^5
     max_resolution: int = 2048  # R_max = 2^11
     init_scale: float = 1e-4
+    # "torch" (pure PyTorch, CPU and CUDA) or "tcnn" (tinycudann's fused grid, CUDA only, opt-in: its
+    # parameters are laid out differently, so a tcnn-trained model loads only where tinycudann does)
+    backend: Literal["torch", "tcnn"] = "torch"
 
 
 @dataclass

@@ -146,3 +146,119 @@ def test_mask_only_render_matches_full_render_and_the_sphere_silhouette():
     assert (mask[dist < radius_px - 1.0] > 0.95).all()
     assert (mask[dist > radius_px + 1.0] < 0.05).all()
     assert abs(depth[n // 2, n // 2] - (d - r)) < 0.05 * r
+
+
+# ---------------------------------------------------------------- the optional tinycudann grid
+class _StandInEncoding(torch.nn.Module):
+    """tcnn.Encoding's interface (params, half-precision output by default), computed by our grid, so
+    that the glue of `TcnnHashGrid` is tested on machines without tinycudann. Not a tcnn check."""
+
+    configs: list = []
+
+    def __init__(self, n_input_dims, encoding_config, seed=1337, dtype=None):
+        super().__init__()
+        assert n_input_dims == 3
+        _StandInEncoding.configs.append(dict(encoding_config))
+        L, F = encoding_config["n_levels"], encoding_config["n_features_per_level"]
+        top = encoding_config["base_resolution"] * encoding_config["per_level_scale"] ** (L - 1)
+        cfg = HashGridConfig(L, F, encoding_config["log2_hashmap_size"], encoding_config["base_resolution"],
+                             int(round(top)))  # fmt: skip
+        self.inner = HashGrid(cfg)
+        self.params = self.inner.table
+        self.dtype = dtype or torch.half
+
+    def forward(self, x):
+        assert x.is_contiguous() and float(x.detach().min()) >= 0.0 and float(x.detach().max()) <= 1.0
+        return self.inner(x).to(self.dtype)
+
+
+def test_tcnn_backend_glue_with_a_stand_in(monkeypatch):
+    import types
+
+    from softnerf.model import encoders
+
+    fake = types.SimpleNamespace(Encoding=_StandInEncoding)
+    monkeypatch.setattr(encoders, "_import_tcnn", lambda: fake)
+    cfg = HashGridConfig(n_levels=4, features_per_level=2, log2_table_size=10, base_resolution=4,
+                         max_resolution=64, backend="tcnn")  # fmt: skip
+    g = encoders.make_hash_grid(cfg)
+    assert isinstance(g, encoders.TcnnHashGrid)
+    sent = _StandInEncoding.configs[-1]
+    assert sent["otype"] == "HashGrid" and sent["n_levels"] == 4 and sent["log2_hashmap_size"] == 10
+    assert sent["per_level_scale"] == pytest.approx(16 ** (1 / 3))  # 4 -> 64 in 3 steps
+    x = torch.rand(30, 3) * 1.2 - 0.1  # a little outside [0, 1]: clamped
+    out = g(x)
+    assert out.dtype == torch.float32 and out.shape == (30, 8)
+    g.set_active_levels(2)
+    assert g.active_levels == 2 and torch.count_nonzero(g(x)[:, 4:]) == 0
+    # in a model: the grid's parameters are trained with the grid's learning rate, the Eikonal term
+    # reaches them through the double backward
+    config = tiny()
+    config.field.hash_grid.backend = "tcnn"
+    config.field.hash_grid.features_per_level = 2
+    model = SelfModel.create(config, BOX, RANGE, device="cpu")
+    names = [n for n, _ in model.net.named_parameters() if "hash_grid" in n]
+    assert names == ["field.hash_grid.encoding.params"]
+    pts = torch.rand(64, 3, requires_grad=True)
+    field = model.net.field
+    feat = field.kinematic_encoder(torch.zeros(1, 4)).expand(64, -1)
+    sdf = field.sdf_decoder(torch.cat([pts, field.hash_grid(pts), feat], -1))[:, 0]
+    (grad,) = torch.autograd.grad(sdf.sum(), pts, create_graph=True)
+    ((grad.norm(dim=-1) - 1.0) ** 2).mean().backward()
+    assert field.hash_grid.encoding.params.grad is not None
+
+
+def test_tcnn_backend_errors(monkeypatch, tmp_path):
+    from softnerf.model import encoders
+
+    cfg = HashGridConfig(features_per_level=3, backend="tcnn")
+    with pytest.raises(ValueError, match="features_per_level: tinycudann supports 1, 2, 4 or 8"):
+        encoders.make_hash_grid(cfg)
+    with pytest.raises(ValueError, match="backend: expected 'torch' or 'tcnn', got 'cuda'"):
+        encoders.make_hash_grid(HashGridConfig(backend="cuda"))
+    try:
+        import tinycudann  # noqa: F401
+
+        have_tcnn = torch.cuda.is_available()
+    except ImportError:
+        have_tcnn = False
+    if have_tcnn:
+        pytest.skip("tinycudann and CUDA are here: the missing-backend message cannot be shown")
+    with pytest.raises(RuntimeError, match="backend is 'tcnn'"):
+        encoders.make_hash_grid(HashGridConfig(backend="tcnn"))
+    # a model trained with tcnn, loaded where tcnn is missing: the file is named
+    fake = __import__("types").SimpleNamespace(Encoding=_StandInEncoding)
+    monkeypatch.setattr(encoders, "_import_tcnn", lambda: fake)
+    config = tiny()
+    config.field.hash_grid.backend = "tcnn"
+    SelfModel.create(config, BOX, RANGE, device="cpu").save(tmp_path / "tcnn.pt")
+    monkeypatch.undo()
+    with pytest.raises(RuntimeError, match="tcnn.pt: field.hash_grid.backend is 'tcnn'"):
+        SelfModel.load(tmp_path / "tcnn.pt", device="cpu")
+
+
+def _tcnn_on_cuda() -> bool:
+    try:
+        import tinycudann  # noqa: F401
+    except ImportError:
+        return False
+    return torch.cuda.is_available()
+
+
+@pytest.mark.skipif(not _tcnn_on_cuda(), reason="needs tinycudann and CUDA")
+def test_tcnn_backend_on_cuda_is_continuous_and_trains():
+    from softnerf.model.encoders import make_hash_grid
+
+    torch.manual_seed(0)
+    cfg = HashGridConfig(n_levels=4, features_per_level=2, log2_table_size=12, base_resolution=4,
+                         max_resolution=64, backend="tcnn")  # fmt: skip
+    g = make_hash_grid(cfg).cuda()
+    with torch.no_grad():
+        g.encoding.params.uniform_(-1, 1)
+    x = torch.rand(256, 3, device="cuda") * 0.9 + 0.05
+    assert (g(x + 1e-4) - g(x)).abs().max() < 0.05  # trilinear: no jumps
+    config = tiny()
+    config.field.hash_grid.backend = "tcnn"
+    model = SelfModel.create(config, BOX, RANGE, device="cuda")
+    pts = np.random.default_rng(0).uniform(BOX[0], BOX[1], size=(50, 3))
+    assert np.isfinite(model.sdf(pts, RANGE[:, 1])).all()

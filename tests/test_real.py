@@ -257,6 +257,27 @@ def test_color_key_on_a_saturated_background() -> None:
 
 
 @needs_real
+def test_color_key_when_the_robot_reaches_the_frame_edge() -> None:
+    import cv2
+
+    from softnerf.data.real.segment import ColorKey
+
+    rng = np.random.default_rng(1)
+    h, w = 120, 200
+    yy, xx = np.mgrid[:h, :w]
+    hsv = np.stack(
+        [rng.random((h, w)) * 179, 150 + 100 * rng.random((h, w)), 90 + 160 * rng.random((h, w))], -1
+    )
+    rgb = cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB)
+    truth = (np.abs(xx - 100) <= 30) & (yy >= 40)  # a grey trunk hanging out of the bottom edge
+    rgb[truth] = 120
+    key = ColorKey()
+    assert key.raw(rgb).sum() < 0.05 * truth.sum()  # its grey is in the border: the plain key fails
+    assert key.disagreeing_sides(cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)) == [1]
+    assert _iou(key(rgb), truth) > 0.98
+
+
+@needs_real
 def test_sam_is_never_downloaded(tmp_path: Path) -> None:
     from softnerf.data.real.segment import make_segmenter, sam_prompts
 

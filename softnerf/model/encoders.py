@@ -94,6 +94,76 @@ class HashGrid(nn.Module):
         return out.reshape(x.shape[0], -1)
 
 
+def _import_tcnn():
+    """tinycudann, or a clear error: it is optional and needs CUDA."""
+    try:
+        import tinycudann
+    except ImportError as exc:
+        raise RuntimeError(
+            "field.hash_grid.backend is 'tcnn' but tinycudann is not installed (it is not on PyPI: "
+            "pip install git+https://github.com/NVlabs/tiny-cuda-nn/#subdirectory=bindings/torch, on a "
+            "machine with CUDA); use backend 'torch' (the default) otherwise"
+        ) from exc
+    if not torch.cuda.is_available():
+        raise RuntimeError("field.hash_grid.backend is 'tcnn', which needs CUDA; this machine has none")
+    return tinycudann
+
+
+class TcnnHashGrid(nn.Module):
+    """The same encoding through tinycudann's fused CUDA grid (`tcnn.Encoding`, otype HashGrid): same
+    level count, feature count, table size, R_min and growth b. tinycudann places its levels' lattices
+    a little differently (scale R_l - 1, half-cell offset), so its parameters are not interchangeable
+    with `HashGrid`'s. Second derivatives through the grid (the Eikonal term) are supported by tcnn
+    for grid encodings. The progressive mask multiplies the output per level."""
+
+    def __init__(self, cfg: HashGridConfig):
+        super().__init__()
+        if cfg.features_per_level not in (1, 2, 4, 8):
+            raise ValueError(
+                f"field.hash_grid.features_per_level: tinycudann supports 1, 2, 4 or 8, got "
+                f"{cfg.features_per_level}"
+            )
+        tcnn = _import_tcnn()
+        self.cfg = cfg
+        L = cfg.n_levels
+        growth = math.exp((math.log(cfg.max_resolution) - math.log(cfg.base_resolution)) / max(L - 1, 1))
+        self.encoding_config = {
+            "otype": "HashGrid",
+            "n_levels": L,
+            "n_features_per_level": cfg.features_per_level,
+            "log2_hashmap_size": cfg.log2_table_size,
+            "base_resolution": cfg.base_resolution,
+            "per_level_scale": growth,
+            "interpolation": "Linear",
+        }
+        try:  # float32 output where the bindings offer it (half precision is their default)
+            self.encoding = tcnn.Encoding(3, self.encoding_config, dtype=torch.float32)
+        except TypeError:
+            self.encoding = tcnn.Encoding(3, self.encoding_config)
+        self.register_buffer("level_mask", torch.ones(L), persistent=True)
+        self.output_dim = L * cfg.features_per_level
+        self.resolution_list = [int(math.floor(cfg.base_resolution * growth**lv + 1e-6)) for lv in range(L)]
+
+    n_levels = HashGrid.n_levels
+    active_levels = HashGrid.active_levels
+    set_active_levels = HashGrid.set_active_levels
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (N, 3) in [0, 1] -> F_g(x): (N, L * F) float32, levels beyond the active ones zero."""
+        out = self.encoding(x.clamp(0.0, 1.0).contiguous()).float()
+        out = out.reshape(x.shape[0], self.cfg.n_levels, self.cfg.features_per_level)
+        return (out * self.level_mask[None, :, None]).reshape(x.shape[0], -1)
+
+
+def make_hash_grid(cfg: HashGridConfig) -> nn.Module:
+    """The hash grid of `cfg.backend`: `HashGrid` (torch) or `TcnnHashGrid` (tcnn)."""
+    if cfg.backend == "torch":
+        return HashGrid(cfg)
+    if cfg.backend == "tcnn":
+        return TcnnHashGrid(cfg)
+    raise ValueError(f"field.hash_grid.backend: expected 'torch' or 'tcnn', got {cfg.backend!r}")
+
+
 class PositionalEncoding(nn.Module):
     """gamma(p) = (p, sin(2^k pi p), cos(2^k pi p)), k = 0..K-1 (NeRF)."""
 

@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from softnerf.config import FieldConfig, TRBSTConfig
-from softnerf.model.encoders import HashGrid, PositionalEncoding
+from softnerf.model.encoders import PositionalEncoding, make_hash_grid
 
 
 class SceneNormalization(nn.Module):
@@ -67,7 +67,7 @@ class KinematicSDFField(nn.Module):
     def __init__(self, cfg: FieldConfig, num_cables: int):
         super().__init__()
         self.cfg = cfg
-        self.hash_grid = HashGrid(cfg.hash_grid)
+        self.hash_grid = make_hash_grid(cfg.hash_grid)
         k_dims = [num_cables] + [cfg.kinematic_width] * (cfg.kinematic_depth - 1) + [cfg.kinematic_features]
         self.kinematic_encoder = _mlp(k_dims)
         xyz_dim = 3 if cfg.include_xyz else 0

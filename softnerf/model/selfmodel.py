@@ -71,7 +71,10 @@ class SelfModel:
         if ckpt["format"] != FORMAT:
             raise ValueError(f"{source}: field 'format' is {ckpt['format']!r}, expected {FORMAT!r}")
         config = Config.from_dict(ckpt["config"], source=f"{source}:config")
-        net = SelfModelNet(config, np.asarray(ckpt["scene_box"]), np.asarray(ckpt["cable_length_range"]))
+        try:
+            net = SelfModelNet(config, np.asarray(ckpt["scene_box"]), np.asarray(ckpt["cable_length_range"]))
+        except (RuntimeError, ValueError) as exc:  # e.g. a tcnn grid where tinycudann or CUDA is missing
+            raise RuntimeError(f"{source}: {exc}") from exc
         net.load_state_dict(ckpt["state_dict"])
         return cls(net.to(resolve_device(device)), ckpt.get("cable_names"), ckpt.get("meta"))
 

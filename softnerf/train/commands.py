@@ -19,6 +19,7 @@ def train(
     seed: int = 0,
     threads: int = 0,
     color_loss_in_mask_only: bool = False,
+    hash_backend: Literal["torch", "tcnn"] = "torch",
     progress: bool = True,
 ) -> None:
     """Train a self-model on a dataset written by `softnerf simulate` or `softnerf import-video`.
@@ -36,6 +37,8 @@ def train(
         seed: seed of the initialisation and the data order.
         threads: CPU threads (0 = all cores; on a busy machine 1 is much faster).
         color_loss_in_mask_only: colour loss only inside the masks (real data with a textured background).
+        hash_backend: torch (pure PyTorch, CPU or CUDA) or tcnn (tinycudann, CUDA only, if installed; a
+            tcnn-trained model loads only where tinycudann does).
         progress: show a progress bar.
     """
     from softnerf.config import preset as make_preset
@@ -51,6 +54,7 @@ def train(
     cfg.train.seed = seed
     cfg.train.threads = threads
     cfg.train.color_loss_in_mask_only = color_loss_in_mask_only
+    cfg.field.hash_grid.backend = hash_backend
     model = train_run(data, out, cfg, device=device, resume=resume, progress=progress)
     err = model.meta.get("train_error", {})
     print(

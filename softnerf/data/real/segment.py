@@ -1,9 +1,11 @@
 """Robot masks from RGB frames, behind one interface: `Segmenter.__call__(rgb) -> (H, W) bool`.
 
 - `ColorKey`: colour keying. Automatic: HSV thresholds of the background learnt from the image border
-  (per channel the range holding 99.5 % of the border pixels, hue as an arc of its circle, widened by a
+  (per channel the range holding 99 % of the border pixels, hue as an arc of its circle, widened by a
   margin); every pixel outside that range is robot. It needs a background whose colours differ from the
   robot's in at least one channel, e.g. a saturated, textured backdrop behind a white or grey robot.
+  A robot that reaches the frame's edge puts its own colours into the border; when the key then finds
+  no robot, the border is learnt again without the side(s) whose pixels disagree with the other sides.
   Given: an HSV range of the robot's colour (OpenCV scale: H 0-179, S and V 0-255). Then components
   smaller than `min_area` are dropped and small holes filled.
 - `GrabCut`: OpenCV's GrabCut initialised from the colour key (sure robot = the eroded key, probable
@@ -108,14 +110,23 @@ class ColorKey:
         if not 0.5 < self.coverage <= 1.0:
             raise ValueError(f"coverage: must be in (0.5, 1], got {self.coverage}")
 
-    def background_range(self, hsv: np.ndarray) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
-        """The background's HSV range learnt from the border: per channel the central `coverage` of the
-        border pixels (for hue, the shortest arc of the circle holding them), widened by `margin`."""
+    def _sides(self, hsv: np.ndarray) -> list[np.ndarray]:
+        """The border's pixels, per side (top, bottom, left, right; corners in two sides): (n, 3) int."""
         h, w = hsv.shape[:2]
         b = max(1, int(round(self.border * min(h, w))))
-        ring = np.ones((h, w), dtype=bool)
-        ring[b:-b, b:-b] = False
-        px = hsv[ring].astype(np.int64)
+        strips = (hsv[:b], hsv[h - b :], hsv[:, :b], hsv[:, w - b :])
+        return [s.reshape(-1, 3).astype(np.int64) for s in strips]
+
+    def background_range(
+        self, hsv: np.ndarray, sides: tuple[int, ...] = (0, 1, 2, 3)
+    ) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
+        """The background's HSV range learnt from the border (the given sides of it: 0 top, 1 bottom,
+        2 left, 3 right): per channel the central `coverage` of the border pixels (for hue, the shortest
+        arc of the circle holding them), widened by `margin`."""
+        strips = self._sides(hsv)
+        return self._range(np.concatenate([strips[k] for k in sides]))
+
+    def _range(self, px: np.ndarray) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
         tail = 100.0 * (1.0 - self.coverage) / 2.0
         lo_s, hi_s = np.percentile(px[:, 1], [tail, 100.0 - tail])
         lo_v, hi_v = np.percentile(px[:, 2], [tail, 100.0 - tail])
@@ -129,12 +140,12 @@ class ColorKey:
         high = (int(hi_h), int(min(255, hi_s + ms)), int(min(255, hi_v + mv)))
         return low, high
 
-    def raw(self, rgb: np.ndarray) -> np.ndarray:
-        """The key before cleaning: True = robot."""
+    def raw(self, rgb: np.ndarray, sides: tuple[int, ...] = (0, 1, 2, 3)) -> np.ndarray:
+        """The key before cleaning, the background learnt from the given border sides: True = robot."""
         hsv = to_hsv(rgb)
         if self.hsv_low is not None:
             return _in_range(hsv, self.hsv_low, self.hsv_high)  # type: ignore[arg-type]
-        low, high = self.background_range(hsv)
+        low, high = self.background_range(hsv, sides)
         robot = ~_in_range(hsv, low, high)
         if self.balance > 0 and robot.any():
             low, high = self._balanced(hsv, robot, low, high)
@@ -161,11 +172,29 @@ class ColorKey:
                 hi[c] = int(round(bound + self.balance * (median - bound)))
         return (lo[0], lo[1], lo[2]), (hi[0], hi[1], hi[2])
 
+    def disagreeing_sides(self, hsv: np.ndarray) -> list[int]:
+        """Border sides ordered by the share of their pixels outside the range learnt from the other
+        three, largest first; only those above twice the share that `coverage` leaves out."""
+        strips = self._sides(hsv)
+        shares = []
+        for k in range(4):
+            low, high = self._range(np.concatenate([strips[j] for j in range(4) if j != k]))
+            shares.append(1.0 - float(_in_range(strips[k][None], low, high).mean()))
+        order = sorted(range(4), key=lambda k: -shares[k])
+        return [k for k in order if shares[k] > 2.0 * (1.0 - self.coverage)]
+
     def __call__(self, rgb: np.ndarray) -> np.ndarray:
         area = rgb.shape[0] * rgb.shape[1]
-        return clean_mask(
-            self.raw(rgb), int(self.min_area * area), int(self.max_hole * area), self.keep_ratio
-        )
+        sizes = int(self.min_area * area), int(self.max_hole * area), self.keep_ratio
+        mask = clean_mask(self.raw(rgb), *sizes)
+        if self.hsv_low is None and not mask.any():  # the robot may reach the edge: see the module doc
+            sides = [0, 1, 2, 3]
+            for k in self.disagreeing_sides(to_hsv(rgb))[:2]:
+                sides.remove(k)
+                mask = clean_mask(self.raw(rgb, tuple(sides)), *sizes)
+                if mask.any():
+                    break
+        return mask
 
 
 def _hue_arc(hue: np.ndarray, coverage: float) -> tuple[int, int]:
