@@ -12,7 +12,10 @@ Stages (each timed):
      models, against the colour-keyed input masks), and pictures of predicted vs input masks.
 
 `--reuse` keeps what a killed run finished: a complete capture and import in --work are used as they are,
-and a training with a checkpoint resumes (`softnerf train --resume`), one with a model is loaded.
+a training with a checkpoint resumes (`softnerf train --resume`), one with a model is loaded, and a
+held-out evaluation already written (RUN/heldout_xN.npz) is read back; work/settings.json must show the
+same capture and import settings, a loaded model the same config. Reused stages have no time in times_s
+(a model's train_seconds, its step time, survives resumes).
 
 The paper's scale is `--actuations 21 --video-frames 88 --frames 22 --width 1024 --height 576` (hours on a
 2-core CPU). Prints a table; writes JSON to --out and pictures to --pictures.
@@ -94,12 +97,33 @@ def train(
     # Real captures: the background is a textured room the model does not hold; colour only on the robot.
     cfg.train.color_loss_in_mask_only = True
     if reuse and (out / "model.pt").exists():
-        return SelfModel.load(out)
+        model = SelfModel.load(out)
+        if model.config.to_dict() != cfg.to_dict():
+            raise SystemExit(f"{out}: --reuse: the model there was trained with other settings")
+        return model
+    for stale in out.glob("heldout_x*.npz"):  # evaluations of the model about to change
+        stale.unlink()
     if reuse and (out / "checkpoints" / "last.pt").exists():
         return train_run(data, out, cfg, device="auto", resume=True, progress=False)
     if out.exists():
         shutil.rmtree(out)
     return train_run(data, out, cfg, device="auto", progress=False)
+
+
+CAPTURE_SETTINGS = ("actuations", "video_frames", "frames", "width", "height", "k1", "seed", "first_octave")
+
+
+def check_reuse(work: Path, args: argparse.Namespace) -> None:
+    """--reuse only where work/settings.json shows the same capture and import settings."""
+    path = work / "settings.json"
+    if not path.exists():
+        raise SystemExit(
+            f"{path}: --reuse: missing, so the capture there cannot be checked; run without --reuse"
+        )
+    saved = json.loads(path.read_text())
+    diff = [k for k in CAPTURE_SETTINGS if saved.get(k) != getattr(args, k)]
+    if diff:
+        raise SystemExit(f"{path}: --reuse: made with other settings ({', '.join(diff)})")
 
 
 def scaled_camera(camera: Any, factor: int) -> Any:
@@ -149,6 +173,21 @@ def held_out_masks(
         "views": len(exact),
         "resolution": [cam.width, cam.height],
     }, pictures
+
+
+def save_heldout(path: Path, metrics: dict[str, Any], pictures: list[tuple]) -> None:
+    """The held-out evaluation of one model (metrics and picture arrays), for `--reuse`."""
+    arrays = {f"p{i}_{k}": a for i, row in enumerate(pictures) for k, a in enumerate(row)}
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez_compressed(tmp, metrics=json.dumps(metrics), **arrays)
+    os.replace(tmp, path)
+
+
+def load_heldout(path: Path) -> tuple[dict[str, Any], list[tuple]]:
+    with np.load(path) as z:
+        metrics = json.loads(str(z["metrics"]))
+        n = len({k.split("_")[0] for k in z.files if k.startswith("p")})
+        return metrics, [tuple(z[f"p{i}_{k}"] for k in range(4)) for i in range(n)]
 
 
 def picture_sheet(rows: dict[str, list[tuple]], path: Path, max_views: int = 4) -> None:
@@ -226,17 +265,17 @@ def main() -> None:
         phone=PhoneCamera(width=args.width, height=args.height, k1=args.k1),
         seed=args.seed,
     )
-    if args.reuse and (capture / "cables.csv").exists():
-        names = load_capture_truth(capture).names
-        if len(names) != args.actuations:
-            raise SystemExit(
-                f"{capture}: --reuse: {len(names)} actuations there, --actuations {args.actuations}"
-            )
+    reuse = args.reuse  # turned off from the first stage that is computed again: later ones follow it
+    if reuse and (capture / "cables.csv").exists():
+        check_reuse(work, args)
         print(f"[capture] reused {capture}", flush=True)
     else:
+        reuse = False
+        (work / "settings.json").unlink(missing_ok=True)
         with _timed("capture", times):
             simulate_capture(capture, settings, overwrite=True, progress=False)
-        names = load_capture_truth(capture).names
+        (work / "settings.json").write_text(json.dumps({k: getattr(args, k) for k in CAPTURE_SETTINGS}))
+    names = load_capture_truth(capture).names
     imported = work / "imported"
     options = ImportOptions(
         frames=args.frames,
@@ -244,9 +283,10 @@ def main() -> None:
         overwrite=True,
         sfm=SfMOptions(threads=args.threads, first_octave=args.first_octave),
     )
-    if args.reuse and (imported / "transforms.json").exists():
+    if reuse and (imported / "transforms.json").exists():
         print(f"[import] reused {imported}", flush=True)
     else:
+        reuse = False
         with _timed("import", times):
             import_capture(imported, capture / "cables.csv", capture / "videos", options)
     ds = load_dataset(imported)
@@ -286,17 +326,21 @@ def main() -> None:
                 )
             if true_data is None:
                 true_data = work / "true"
-                if not (args.reuse and (true_data / "transforms.json").exists()):
+                if not (reuse and (true_data / "transforms.json").exists()):
                     true_dataset(imported, capture, true_data)
             data, kind = true_data, "softnerf"
         else:
             data, kind = imported, method
         with _timed(f"train {method}", times):
-            model = train(
-                data, work / f"run_{method}", kind, args.preset, args.iters, args.threads, args.reuse
-            )
-        with _timed(f"eval {method}", times):
-            metrics, pics = held_out_masks(model, data, capture, args.eval_scale)
+            model = train(data, work / f"run_{method}", kind, args.preset, args.iters, args.threads, reuse)
+        cache = work / f"run_{method}" / f"heldout_x{args.eval_scale}.npz"
+        if reuse and cache.exists():
+            metrics, pics = load_heldout(cache)
+            print(f"[eval {method}] reused {cache}", flush=True)
+        else:
+            with _timed(f"eval {method}", times):
+                metrics, pics = held_out_masks(model, data, capture, args.eval_scale)
+            save_heldout(cache, metrics, pics)
         metrics["train_seconds"] = model.meta.get("train_seconds")  # step time, also over resumes
         metrics["iterations"] = model.meta.get("iterations")
         results[method] = metrics

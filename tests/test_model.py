@@ -179,6 +179,7 @@ def test_tcnn_backend_glue_with_a_stand_in(monkeypatch):
 
     fake = types.SimpleNamespace(Encoding=_StandInEncoding)
     monkeypatch.setattr(encoders, "_import_tcnn", lambda: fake)
+    monkeypatch.setattr(encoders.TcnnHashGrid, "device_type", "cpu")  # where the stand-in runs
     cfg = HashGridConfig(n_levels=4, features_per_level=2, log2_table_size=10, base_resolution=4,
                          max_resolution=64, backend="tcnn")  # fmt: skip
     g = encoders.make_hash_grid(cfg)
@@ -191,6 +192,7 @@ def test_tcnn_backend_glue_with_a_stand_in(monkeypatch):
     assert out.dtype == torch.float32 and out.shape == (30, 8)
     g.set_active_levels(2)
     assert g.active_levels == 2 and torch.count_nonzero(g(x)[:, 4:]) == 0
+    assert float(g.encoding.params.detach().abs().max()) <= cfg.init_scale  # our init, not tcnn's
     # in a model: the grid's parameters are trained with the grid's learning rate, the Eikonal term
     # reaches them through the double backward
     config = tiny()
@@ -206,6 +208,11 @@ def test_tcnn_backend_glue_with_a_stand_in(monkeypatch):
     (grad,) = torch.autograd.grad(sdf.sum(), pts, create_graph=True)
     ((grad.norm(dim=-1) - 1.0) ** 2).mean().backward()
     assert field.hash_grid.encoding.params.grad is not None
+    monkeypatch.setattr(encoders.TcnnHashGrid, "device_type", "cuda")
+    with pytest.raises(ValueError, match="'tcnn' runs on CUDA only; device cpu"):
+        SelfModel.create(config, BOX, RANGE, device="cpu")
+    with pytest.raises(ValueError, match="'tcnn' runs on CUDA only; the points are on cpu"):
+        field.hash_grid(pts)
 
 
 def test_tcnn_backend_errors(monkeypatch, tmp_path):
@@ -216,33 +223,30 @@ def test_tcnn_backend_errors(monkeypatch, tmp_path):
         encoders.make_hash_grid(cfg)
     with pytest.raises(ValueError, match="backend: expected 'torch' or 'tcnn', got 'cuda'"):
         encoders.make_hash_grid(HashGridConfig(backend="cuda"))
-    try:
-        import tinycudann  # noqa: F401
-
-        have_tcnn = torch.cuda.is_available()
-    except ImportError:
-        have_tcnn = False
-    if have_tcnn:
+    if _tcnn_on_cuda():
         pytest.skip("tinycudann and CUDA are here: the missing-backend message cannot be shown")
-    with pytest.raises(RuntimeError, match="backend is 'tcnn'"):
+    with pytest.raises(ValueError, match="backend is 'tcnn'"):
         encoders.make_hash_grid(HashGridConfig(backend="tcnn"))
     # a model trained with tcnn, loaded where tcnn is missing: the file is named
     fake = __import__("types").SimpleNamespace(Encoding=_StandInEncoding)
     monkeypatch.setattr(encoders, "_import_tcnn", lambda: fake)
+    monkeypatch.setattr(encoders.TcnnHashGrid, "device_type", "cpu")
     config = tiny()
     config.field.hash_grid.backend = "tcnn"
     SelfModel.create(config, BOX, RANGE, device="cpu").save(tmp_path / "tcnn.pt")
     monkeypatch.undo()
-    with pytest.raises(RuntimeError, match="tcnn.pt: field.hash_grid.backend is 'tcnn'"):
+    with pytest.raises(ValueError, match="tcnn.pt: field.hash_grid.backend is 'tcnn'"):
         SelfModel.load(tmp_path / "tcnn.pt", device="cpu")
 
 
 def _tcnn_on_cuda() -> bool:
+    if not torch.cuda.is_available():
+        return False
     try:
         import tinycudann  # noqa: F401
-    except ImportError:
+    except (ImportError, OSError):  # OSError: installed, but no build for this GPU
         return False
-    return torch.cuda.is_available()
+    return True
 
 
 @pytest.mark.skipif(not _tcnn_on_cuda(), reason="needs tinycudann and CUDA")
@@ -262,3 +266,13 @@ def test_tcnn_backend_on_cuda_is_continuous_and_trains():
     model = SelfModel.create(config, BOX, RANGE, device="cuda")
     pts = np.random.default_rng(0).uniform(BOX[0], BOX[1], size=(50, 3))
     assert np.isfinite(model.sdf(pts, RANGE[:, 1])).all()
+    assert g(x).dtype == torch.float32
+    # the Eikonal term's double backward reaches the grid's parameters
+    field = model.net.field
+    p = torch.rand(256, 3, device="cuda", requires_grad=True)
+    feat = field.kinematic_encoder(torch.zeros(1, 4, device="cuda")).expand(256, -1)
+    sdf = field.sdf_decoder(torch.cat([p, field.hash_grid(p), feat], -1))[:, 0]
+    (grad,) = torch.autograd.grad(sdf.sum(), p, create_graph=True)
+    ((grad.norm(dim=-1) - 1.0) ** 2).mean().backward()
+    params_grad = field.hash_grid.encoding.params.grad
+    assert params_grad is not None and torch.isfinite(params_grad).all() and params_grad.abs().sum() > 0

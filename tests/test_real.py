@@ -275,6 +275,11 @@ def test_color_key_when_the_robot_reaches_the_frame_edge() -> None:
     assert key.raw(rgb).sum() < 0.05 * truth.sum()  # its grey is in the border: the plain key fails
     assert key.disagreeing_sides(cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)) == [1]
     assert _iou(key(rgb), truth) > 0.98
+    # no robot, a floor of another colour along the bottom: the empty mask stands
+    floor = rgb.copy()
+    floor[100:] = cv2.cvtColor(np.full((20, w, 3), (30, 60, 60), np.uint8), cv2.COLOR_HSV2RGB)
+    floor[truth] = cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2RGB)[truth]
+    assert not key(floor).any()
 
 
 @needs_real

@@ -95,17 +95,19 @@ class HashGrid(nn.Module):
 
 
 def _import_tcnn():
-    """tinycudann, or a clear error: it is optional and needs CUDA."""
+    """tinycudann, or a clear error (ValueError, as for any other bad setting): it is optional and
+    needs CUDA (its import itself fails without a usable GPU)."""
+    if not torch.cuda.is_available():
+        raise ValueError("field.hash_grid.backend is 'tcnn', which needs CUDA; this machine has none")
     try:
         import tinycudann
-    except ImportError as exc:
-        raise RuntimeError(
-            "field.hash_grid.backend is 'tcnn' but tinycudann is not installed (it is not on PyPI: "
-            "pip install git+https://github.com/NVlabs/tiny-cuda-nn/#subdirectory=bindings/torch, on a "
-            "machine with CUDA); use backend 'torch' (the default) otherwise"
+    except (ImportError, OSError) as exc:
+        raise ValueError(
+            "field.hash_grid.backend is 'tcnn' but tinycudann cannot be imported "
+            f"({type(exc).__name__}: {exc}); it is not on PyPI: pip install "
+            "git+https://github.com/NVlabs/tiny-cuda-nn/#subdirectory=bindings/torch; or use backend "
+            "'torch' (the default)"
         ) from exc
-    if not torch.cuda.is_available():
-        raise RuntimeError("field.hash_grid.backend is 'tcnn', which needs CUDA; this machine has none")
     return tinycudann
 
 
@@ -115,6 +117,8 @@ class TcnnHashGrid(nn.Module):
     a little differently (scale R_l - 1, half-cell offset), so its parameters are not interchangeable
     with `HashGrid`'s. Second derivatives through the grid (the Eikonal term) are supported by tcnn
     for grid encodings. The progressive mask multiplies the output per level."""
+
+    device_type = "cuda"  # where tinycudann runs (tests' stand-in: cpu)
 
     def __init__(self, cfg: HashGridConfig):
         super().__init__()
@@ -140,9 +144,10 @@ class TcnnHashGrid(nn.Module):
             self.encoding = tcnn.Encoding(3, self.encoding_config, dtype=torch.float32)
         except TypeError:
             self.encoding = tcnn.Encoding(3, self.encoding_config)
+        with torch.no_grad():  # our init_scale, from torch's (seeded) generator
+            self.encoding.params.uniform_(-cfg.init_scale, cfg.init_scale)
         self.register_buffer("level_mask", torch.ones(L), persistent=True)
         self.output_dim = L * cfg.features_per_level
-        self.resolution_list = [int(math.floor(cfg.base_resolution * growth**lv + 1e-6)) for lv in range(L)]
 
     n_levels = HashGrid.n_levels
     active_levels = HashGrid.active_levels
@@ -150,9 +155,22 @@ class TcnnHashGrid(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (N, 3) in [0, 1] -> F_g(x): (N, L * F) float32, levels beyond the active ones zero."""
+        if x.device.type != self.device_type:
+            raise ValueError(
+                f"field.hash_grid.backend 'tcnn' runs on CUDA only; the points are on {x.device}"
+            )
         out = self.encoding(x.clamp(0.0, 1.0).contiguous()).float()
         out = out.reshape(x.shape[0], self.cfg.n_levels, self.cfg.features_per_level)
         return (out * self.level_mask[None, :, None]).reshape(x.shape[0], -1)
+
+
+def check_grid_device(module: nn.Module, device: torch.device) -> None:
+    """A tinycudann grid must live on CUDA: a clear error instead of tinycudann's own."""
+    for m in module.modules():
+        if isinstance(m, TcnnHashGrid) and device.type != m.device_type:
+            raise ValueError(
+                f"field.hash_grid.backend 'tcnn' runs on CUDA only; device {device} was asked for"
+            )
 
 
 def make_hash_grid(cfg: HashGridConfig) -> nn.Module:

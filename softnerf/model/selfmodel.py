@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from softnerf.config import Config
+from softnerf.model.encoders import check_grid_device
 from softnerf.model.network import SelfModelNet
 from softnerf.render.rays import pixel_rays
 from softnerf.utils import atomic_write, resolve_device
@@ -41,7 +42,9 @@ class SelfModel:
         cable_names: list[str] | None = None,
         device: str | torch.device = "auto",
     ) -> SelfModel:
-        net = SelfModelNet(config, scene_box, cable_length_range).to(resolve_device(device))
+        net = SelfModelNet(config, scene_box, cable_length_range)
+        check_grid_device(net, resolve_device(device))
+        net = net.to(resolve_device(device))
         if config.method == "softnerf":
             net.field.fit_initial_sphere(config.field.init_fit_steps)
         return cls(net, cable_names)
@@ -73,9 +76,13 @@ class SelfModel:
         config = Config.from_dict(ckpt["config"], source=f"{source}:config")
         try:
             net = SelfModelNet(config, np.asarray(ckpt["scene_box"]), np.asarray(ckpt["cable_length_range"]))
-        except (RuntimeError, ValueError) as exc:  # e.g. a tcnn grid where tinycudann or CUDA is missing
-            raise RuntimeError(f"{source}: {exc}") from exc
+        except ValueError as exc:  # e.g. a tcnn grid where tinycudann or CUDA is missing
+            raise ValueError(f"{source}: {exc}") from exc
         net.load_state_dict(ckpt["state_dict"])
+        try:
+            check_grid_device(net, resolve_device(device))
+        except ValueError as exc:
+            raise ValueError(f"{source}: {exc}") from exc
         return cls(net.to(resolve_device(device)), ckpt.get("cable_names"), ckpt.get("meta"))
 
     @classmethod

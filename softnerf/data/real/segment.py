@@ -111,10 +111,10 @@ class ColorKey:
             raise ValueError(f"coverage: must be in (0.5, 1], got {self.coverage}")
 
     def _sides(self, hsv: np.ndarray) -> list[np.ndarray]:
-        """The border's pixels, per side (top, bottom, left, right; corners in two sides): (n, 3) int."""
+        """The border's pixels, per side (top, bottom, left, right; corners in top and bottom): (n, 3)."""
         h, w = hsv.shape[:2]
         b = max(1, int(round(self.border * min(h, w))))
-        strips = (hsv[:b], hsv[h - b :], hsv[:, :b], hsv[:, w - b :])
+        strips = (hsv[:b], hsv[h - b :], hsv[b : h - b, :b], hsv[b : h - b, w - b :])
         return [s.reshape(-1, 3).astype(np.int64) for s in strips]
 
     def background_range(
@@ -191,10 +191,21 @@ class ColorKey:
             sides = [0, 1, 2, 3]
             for k in self.disagreeing_sides(to_hsv(rgb))[:2]:
                 sides.remove(k)
-                mask = clean_mask(self.raw(rgb, tuple(sides)), *sizes)
-                if mask.any():
-                    break
+                again = clean_mask(self.raw(rgb, tuple(sides)), *sizes)
+                if self._enters_through(again, [j for j in range(4) if j not in sides]):
+                    return again
         return mask
+
+    def _enters_through(self, mask: np.ndarray, removed: list[int]) -> bool:
+        """A robot entering through the removed sides covers part of their strips, not most of them (a
+        strip of another colour, e.g. a floor along the bottom, would be all "robot")."""
+        if not mask.any():
+            return False
+        h, w = mask.shape
+        b = max(1, int(round(self.border * min(h, w))))
+        strips = (mask[:b], mask[h - b :], mask[:, :b], mask[:, w - b :])
+        shares = [float(strips[k].mean()) for k in removed]
+        return max(shares) > 0.0 and all(s < 0.5 for s in shares)
 
 
 def _hue_arc(hue: np.ndarray, coverage: float) -> tuple[int, int]:
