@@ -348,7 +348,11 @@ def main() -> None:
 
     if pictures:
         picture_sheet(pictures, args.pictures / "heldout_masks.png")
-        shutil.copy(imported / "masks_preview.png", args.pictures / "input_masks.png")
+        from PIL import Image  # the importer's contact sheet of all frames, as a JPEG (a few MB in PNG)
+
+        Image.open(imported / "masks_preview.png").convert("RGB").save(
+            args.pictures / "input_masks.jpg", quality=85
+        )
     print()
     head = ("method", "mask MSE (exact)", "IoU % (exact)", "mask MSE (input)", "train s")
     print(f"{head[0]:<16} {head[1]:>17} {head[2]:>14} {head[3]:>17} {head[4]:>8}")
