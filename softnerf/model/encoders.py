@@ -13,6 +13,11 @@ from softnerf.config import HashGridConfig
 _PRIMES = (1, 2654435761, 805459861)
 
 
+def level_growth(cfg: HashGridConfig) -> float:
+    """b = exp((ln R_max - ln R_min) / (L - 1)), the resolution ratio of consecutive levels."""
+    return math.exp((math.log(cfg.max_resolution) - math.log(cfg.base_resolution)) / max(cfg.n_levels - 1, 1))
+
+
 class HashGrid(nn.Module):
     """Multi-resolution hash encoding of points in [0, 1]^3.
 
@@ -26,7 +31,7 @@ class HashGrid(nn.Module):
         super().__init__()
         self.cfg = cfg
         L = cfg.n_levels
-        growth = math.exp((math.log(cfg.max_resolution) - math.log(cfg.base_resolution)) / max(L - 1, 1))
+        growth = level_growth(cfg)
         table = 2**cfg.log2_table_size
         resolutions, sizes, dense = [], [], []
         for level in range(L):
@@ -130,7 +135,7 @@ class TcnnHashGrid(nn.Module):
         tcnn = _import_tcnn()
         self.cfg = cfg
         L = cfg.n_levels
-        growth = math.exp((math.log(cfg.max_resolution) - math.log(cfg.base_resolution)) / max(L - 1, 1))
+        growth = level_growth(cfg)
         self.encoding_config = {
             "otype": "HashGrid",
             "n_levels": L,

@@ -42,9 +42,10 @@ class SelfModel:
         cable_names: list[str] | None = None,
         device: str | torch.device = "auto",
     ) -> SelfModel:
+        dev = resolve_device(device)
         net = SelfModelNet(config, scene_box, cable_length_range)
-        check_grid_device(net, resolve_device(device))
-        net = net.to(resolve_device(device))
+        check_grid_device(net, dev)
+        net = net.to(dev)
         if config.method == "softnerf":
             net.field.fit_initial_sphere(config.field.init_fit_steps)
         return cls(net, cable_names)
@@ -74,16 +75,14 @@ class SelfModel:
         if ckpt["format"] != FORMAT:
             raise ValueError(f"{source}: field 'format' is {ckpt['format']!r}, expected {FORMAT!r}")
         config = Config.from_dict(ckpt["config"], source=f"{source}:config")
-        try:
+        dev = resolve_device(device)
+        try:  # e.g. a tcnn grid where tinycudann or CUDA is missing, or asked onto the CPU
             net = SelfModelNet(config, np.asarray(ckpt["scene_box"]), np.asarray(ckpt["cable_length_range"]))
-        except ValueError as exc:  # e.g. a tcnn grid where tinycudann or CUDA is missing
-            raise ValueError(f"{source}: {exc}") from exc
-        net.load_state_dict(ckpt["state_dict"])
-        try:
-            check_grid_device(net, resolve_device(device))
+            check_grid_device(net, dev)
         except ValueError as exc:
             raise ValueError(f"{source}: {exc}") from exc
-        return cls(net.to(resolve_device(device)), ckpt.get("cable_names"), ckpt.get("meta"))
+        net.load_state_dict(ckpt["state_dict"])
+        return cls(net.to(dev), ckpt.get("cable_names"), ckpt.get("meta"))
 
     @classmethod
     def load(cls, path: str | Path, device: str | torch.device = "auto") -> SelfModel:

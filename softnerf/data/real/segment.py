@@ -110,10 +110,13 @@ class ColorKey:
         if not 0.5 < self.coverage <= 1.0:
             raise ValueError(f"coverage: must be in (0.5, 1], got {self.coverage}")
 
+    def _border_width(self, h: int, w: int) -> int:
+        return max(1, int(round(self.border * min(h, w))))
+
     def _sides(self, hsv: np.ndarray) -> list[np.ndarray]:
         """The border's pixels, per side (top, bottom, left, right; corners in top and bottom): (n, 3)."""
         h, w = hsv.shape[:2]
-        b = max(1, int(round(self.border * min(h, w))))
+        b = self._border_width(h, w)
         strips = (hsv[:b], hsv[h - b :], hsv[b : h - b, :b], hsv[b : h - b, w - b :])
         return [s.reshape(-1, 3).astype(np.int64) for s in strips]
 
@@ -202,7 +205,7 @@ class ColorKey:
         if not mask.any():
             return False
         h, w = mask.shape
-        b = max(1, int(round(self.border * min(h, w))))
+        b = self._border_width(h, w)
         strips = (mask[:b], mask[h - b :], mask[:, :b], mask[:, w - b :])
         shares = [float(strips[k].mean()) for k in removed]
         return max(shares) > 0.0 and all(s < 0.5 for s in shares)
