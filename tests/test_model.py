@@ -276,3 +276,11 @@ def test_tcnn_backend_on_cuda_is_continuous_and_trains():
     ((grad.norm(dim=-1) - 1.0) ** 2).mean().backward()
     params_grad = field.hash_grid.encoding.params.grad
     assert params_grad is not None and torch.isfinite(params_grad).all() and params_grad.abs().sum() > 0
+
+
+def test_trbst_density_activation_is_checked():
+    config = tiny()
+    config.method = "trbst"
+    config.trbst.density_activation = "Relu"
+    with pytest.raises(ValueError, match="trbst.density_activation: expected 'relu' or 'softplus'"):
+        SelfModel.create(config, BOX, RANGE, device="cpu")

@@ -150,6 +150,10 @@ class TRBSTField(nn.Module):
 
     def __init__(self, cfg: TRBSTConfig, num_cables: int):
         super().__init__()
+        if cfg.density_activation not in ("relu", "softplus"):
+            raise ValueError(
+                f"trbst.density_activation: expected 'relu' or 'softplus', got {cfg.density_activation!r}"
+            )
         self.cfg = cfg
         self.pos_encoding = PositionalEncoding(3, cfg.pos_frequencies)
         self.cmd_encoding = PositionalEncoding(num_cables, cfg.cmd_frequencies)
