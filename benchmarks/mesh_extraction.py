@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from softnerf.eval.extract import grid_to_mesh, sample_grid
+from softnerf.render.mesh import grid_to_mesh, sample_grid
 
 BOUNDS = np.array([[-0.02, -0.11, -0.11], [0.21, 0.11, 0.11]])
 LENGTH, RADIUS = 0.195, 0.009

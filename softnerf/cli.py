@@ -1,14 +1,19 @@
 """The `softnerf` command.
 
-Each subcommand is a typed function in the module of the stage it belongs to (its signature is the
-command line, through tyro). Only the chosen command's module is imported, so `softnerf --help` and
-light commands start fast.
+Each subcommand is a typed function in the module of the stage it belongs to: its signature (through
+tyro) is the command line, or, for commands over the whole config tree (`train`), it parses its own
+arguments with tyro. Only the chosen command's module is imported, so `softnerf --help` and light
+commands start fast.
 """
 
 from __future__ import annotations
 
 import importlib
 import sys
+
+import tyro
+
+from softnerf import __version__
 
 # name -> ("module:function", one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -34,11 +39,12 @@ def _usage() -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    import tyro
-
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())
+        return
+    if argv[0] == "--version":
+        print(f"softnerf {__version__}")
         return
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
@@ -52,7 +58,10 @@ def main(argv: list[str] | None = None) -> None:
         print(f"softnerf {name}: not available in this installation ({exc})", file=sys.stderr)
         raise SystemExit(2) from exc
     try:
-        tyro.cli(func, args=rest, prog=f"softnerf {name}")
+        if getattr(func, "parses_own_args", False):
+            func(rest, prog=f"softnerf {name}")
+        else:
+            tyro.cli(func, args=rest, prog=f"softnerf {name}")
     except (ValueError, FileNotFoundError, FileExistsError) as exc:
         # Bad input: a clear one-line message (file and field named by the raiser), no traceback.
         print(f"softnerf {name}: error: {exc}", file=sys.stderr)

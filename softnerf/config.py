@@ -1,8 +1,9 @@
 """Typed configs of the self-model, its renderer and its training, with named presets.
 
-`paper` holds the paper's numbers (Sec. II, III); `fast` is what trains in about half an hour on a 2-core
-CPU; `tiny` is for tests. Every trick of the training is a switch here, and the CLI exposes the ones a
-user changes most (`softnerf train --help`).
+One preset vocabulary for the whole project: `paper` (the paper's numbers, Sec. II, III; for a GPU),
+`fast` (a 2-core CPU), `tiny` (tests). Every trick of the training is a switch here, every field is a
+command-line option of `softnerf train` (`--train.w-mask 0.2`, `--field.hash-grid.n-levels 12`), and
+each config checks its values in `__post_init__`, naming the field.
 """
 
 from __future__ import annotations
@@ -11,7 +12,38 @@ import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args, get_type_hints
+
+from softnerf.utils import atomic_write_text
+
+PresetName = Literal["paper", "fast", "tiny"]
+
+
+def _check(prefix: str, obj: Any, rules: dict[str, tuple[Any, str]]) -> None:
+    """Raise a ValueError naming `prefix.field` for the first rule `(predicate, wanted)` that fails;
+    Literal-typed fields are checked against their choices."""
+    hints = get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        choices = get_args(hints[f.name]) if getattr(hints[f.name], "__origin__", None) is Literal else ()
+        value = getattr(obj, f.name)
+        if choices and value not in choices:
+            raise ValueError(f"{prefix}{f.name}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
+    for name, (ok, wanted) in rules.items():
+        value = getattr(obj, name)
+        if isinstance(value, bool) or not ok(value):
+            raise ValueError(f"{prefix}{name}: expected {wanted}, got {value!r}")
+
+
+def _positive(v: Any) -> bool:
+    return isinstance(v, int | float) and v > 0
+
+
+def _at_least(n: int):
+    return lambda v: isinstance(v, int) and v >= n
+
+
+def _non_negative(v: Any) -> bool:
+    return isinstance(v, int | float) and v >= 0
 
 
 @dataclass
@@ -25,6 +57,17 @@ class HashGridConfig:
     # "torch" (pure PyTorch, CPU and CUDA) or "tcnn" (tinycudann's fused grid, CUDA only, opt-in: its
     # parameters are laid out differently, so a tcnn-trained model loads only where tinycudann does)
     backend: Literal["torch", "tcnn"] = "torch"
+
+    def __post_init__(self) -> None:
+        _check("field.hash_grid.", self, {
+            "n_levels": (_at_least(1), "an integer >= 1"),
+            "features_per_level": (_at_least(1), "an integer >= 1"),
+            "log2_table_size": (lambda v: isinstance(v, int) and 1 <= v <= 30, "an integer in 1..30"),
+            "base_resolution": (_at_least(1), "an integer >= 1"),
+            "max_resolution": (lambda v: isinstance(v, int) and v >= self.base_resolution,
+                               f"an integer >= base_resolution ({self.base_resolution})"),
+            "init_scale": (_positive, "a number > 0"),
+        })  # fmt: skip
 
 
 @dataclass
@@ -45,6 +88,16 @@ class FieldConfig:
     init_variance: float = 0.3  # NeuS: s = exp(10 * variance)
     init_fit_steps: int = 150  # regression steps that make the initial field exactly that sphere
 
+    def __post_init__(self) -> None:
+        _check("field.", self, {
+            **{k: (_at_least(1), "an integer >= 1") for k in (
+                "kinematic_width", "kinematic_features", "sdf_width", "color_width")},
+            **{k: (_at_least(2), "an integer >= 2") for k in ("kinematic_depth", "sdf_depth", "color_depth")},
+            "geo_features": (_at_least(0), "an integer >= 0"),
+            "init_radius": (_positive, "a number > 0"),
+            "init_fit_steps": (_at_least(0), "an integer >= 0"),
+        })  # fmt: skip
+
 
 @dataclass
 class TRBSTConfig:
@@ -64,6 +117,14 @@ class TRBSTConfig:
     # pixels, MSE settles on an empty robot; the pixel is clamped to (0, 1) with a pass-through gradient)
     mask_loss: Literal["mse", "bce"] = "bce"
 
+    def __post_init__(self) -> None:
+        _check("trbst.", self, {
+            "pos_frequencies": (_at_least(0), "an integer >= 0"),
+            "cmd_frequencies": (_at_least(0), "an integer >= 0"),
+            "branch_width": (_at_least(1), "an integer >= 1"),
+            "occupancy_threshold": (lambda v: isinstance(v, int | float) and 0 < v < 1, "a number in (0, 1)"),
+        })  # fmt: skip
+
 
 @dataclass
 class RenderConfig:
@@ -73,6 +134,17 @@ class RenderConfig:
     n_uniform_render: int | None = None  # uniform samples kept in the rendered set (None = all, NeuS)
     perturb: bool = True
     box_margin: float = 0.05  # fraction of the scene box added on each side for near/far
+
+    def __post_init__(self) -> None:
+        _check("render.", self, {
+            "n_uniform": (_at_least(2), "an integer >= 2"),
+            "n_importance": (_at_least(0), "an integer >= 0"),
+            "up_sample_steps": (_at_least(0), "an integer >= 0"),
+            "box_margin": (_non_negative, "a number >= 0"),
+        })  # fmt: skip
+        keep = self.n_uniform_render
+        if keep is not None and not (isinstance(keep, int) and 2 <= keep <= self.n_uniform):
+            raise ValueError(f"render.n_uniform_render: expected None or an integer in 2..n_uniform, got {keep!r}")
 
 
 @dataclass
@@ -109,15 +181,32 @@ class TrainConfig:
     seed: int = 0
     threads: int = 0  # 0 = all cores
 
+    def __post_init__(self) -> None:
+        _check("train.", self, {
+            **{k: (_at_least(1), "an integer >= 1") for k in (
+                "iters", "rays_per_image", "images_per_iter", "error_downsample", "error_refresh_every",
+                "log_every", "checkpoint_every", "level_every", "start_levels")},
+            **{k: (_at_least(0), "an integer >= 0") for k in (
+                "warmup_iters", "cos_anneal_iters", "coarse_iters", "error_refresh_images", "seed", "threads")},
+            **{k: (_positive, "a number > 0") for k in ("lr", "lr_mlp", "fd_eps")},
+            **{k: (_non_negative, "a number >= 0") for k in ("w_color", "w_eikonal", "w_mask", "error_floor")},
+            "lr_final_ratio": (lambda v: isinstance(v, int | float) and 0 <= v <= 1, "a number in [0, 1]"),
+            "n_error_rays": (lambda v: isinstance(v, int) and 0 <= v <= self.rays_per_image,
+                             f"an integer in 0..rays_per_image ({self.rays_per_image})"),
+        })  # fmt: skip
+
 
 @dataclass
 class Config:
-    method: Literal["softnerf", "trbst"] = "softnerf"
-    preset: str = "paper"
+    method: Literal["softnerf", "trbst"] = "softnerf"  # the method class (softnerf.model.methods)
+    preset: PresetName = "paper"  # the preset this config started from
     field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
     trbst: TRBSTConfig = dataclasses.field(default_factory=TRBSTConfig)
     render: RenderConfig = dataclasses.field(default_factory=RenderConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+
+    def __post_init__(self) -> None:
+        _check("", self, {})
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -127,8 +216,6 @@ class Config:
         return _from_dict(cls, data, source)
 
     def save(self, path: Path) -> None:
-        from softnerf.utils import atomic_write_text
-
         atomic_write_text(Path(path), json.dumps(self.to_dict(), indent=2))
 
     @classmethod
@@ -155,10 +242,13 @@ def _from_dict(cls: type, data: dict[str, Any], source: str) -> Any:
             fields[key].default_factory() if fields[key].default_factory is not dataclasses.MISSING else None
         )
         if dataclasses.is_dataclass(default):
-            kwargs[key] = _from_dict(type(default), value, f"{source}.{key}")
+            kwargs[key] = _from_dict(type(default), value, source)
         else:
             kwargs[key] = value
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{source}: {exc}") from exc
 
 
 def paper() -> Config:
@@ -238,6 +328,7 @@ PRESETS = {"paper": paper, "fast": fast, "tiny": tiny}
 
 
 def preset(name: str) -> Config:
+    """A fresh config of the named preset."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
     return PRESETS[name]()

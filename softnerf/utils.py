@@ -1,12 +1,15 @@
-"""Small shared helpers: atomic writes, devices, threads."""
+"""Small shared helpers, one owner each: atomic writes, JSON, devices, threads and denormals."""
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -32,6 +35,35 @@ def atomic_write_text(path: Path, text: str) -> None:
     atomic_write(path, lambda p: p.write_text(text))
 
 
+def json_ready(value: Any, nonfinite: Literal["null", "raise"] = "null") -> Any:
+    """`value` with numpy arrays and scalars turned into Python ones, paths into strings and dict keys
+    into strings, recursively. Non-finite floats become None (strict JSON) or raise a ValueError."""
+    if isinstance(value, dict):
+        return {str(k): json_ready(v, nonfinite) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_ready(v, nonfinite) for v in value]
+    if isinstance(value, np.ndarray):
+        return json_ready(value.tolist(), nonfinite)
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, float | np.floating):
+        if math.isfinite(value):
+            return float(value)
+        if nonfinite == "raise":
+            raise ValueError(f"cannot write a non-finite number ({value}) to JSON")
+        return None
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def write_json(path: Path, data: Any, nonfinite: Literal["null", "raise"] = "null") -> None:
+    """Write `data` as indented strict JSON, atomically (see `json_ready` for the conversions)."""
+    atomic_write_text(Path(path), json.dumps(json_ready(data, nonfinite), indent=2) + "\n")
+
+
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
     """`auto` picks CUDA when it is available, else the CPU."""
     if isinstance(device, torch.device):
@@ -52,8 +84,6 @@ def setup_cpu(threads: int = 0) -> None:
 
 def denormals_flushed() -> bool:
     """Whether the CPU flushes denormals (torch.set_flush_denormal(True), which training sets)."""
-    import numpy as np
-
     return float(np.array([5e-324])[0] * np.float64(1.0)) == 0.0
 
 

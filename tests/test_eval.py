@@ -16,10 +16,13 @@ import torch
 import trimesh
 from scipy.integrate import quad
 
+from softnerf.config import tiny
+from softnerf.data.labelled import labelled_points
 from softnerf.eval import commands
 from softnerf.eval.evaluate import evaluate
-from softnerf.eval.extract import extract_mesh, extract_mesh_occupancy, sample_grid
 from softnerf.eval.metrics import ALL_KEYS, mask_metrics, mean_metrics, mesh_metrics
+from softnerf.model import SelfModel
+from softnerf.render.mesh import extract_mesh, extract_mesh_occupancy, sample_grid
 
 N = 20_000  # surface samples in these tests (the default, 200k, is slower)
 
@@ -460,10 +463,6 @@ def test_commands_evaluate_and_mesh(tmp_path, monkeypatch):
 
 
 def test_occupancy_level_calibration_recovers_the_level_at_the_true_surface(tmp_path):
-    from softnerf.config import tiny
-    from softnerf.eval.calibrate import best_level, labelled_points, set_occupancy_level
-    from softnerf.model import SelfModel
-
     box = np.array([[-0.1, -0.1, -0.1], [0.1, 0.1, 0.1]])
     cfg = tiny()
     cfg.method = "trbst"
@@ -483,11 +482,14 @@ def test_occupancy_level_calibration_recovers_the_level_at_the_true_surface(tmp_
         def mesh_path(self, c):
             return path
 
-    found = best_level(model, labelled_points(Data(), model.scene_box, configs=2, points=8000))
+    found = model.calibrate_surface(labelled_points(Data(), model.scene_box, configs=2, points=8000))
     assert found["level"] == pytest.approx(0.4, abs=0.05) and found["iou"] > 0.95
-    set_occupancy_level(model, found["level"])
+    assert model.config.trbst.occupancy_threshold == found["level"] and cfg.trbst.occupancy_threshold == 0.5
+    assert found["configs"] == [0, 1]
     mesh = model.mesh(np.full(4, 0.17), resolution=48)
     assert np.linalg.norm(mesh.vertices, axis=1).mean() == pytest.approx(radius, rel=0.08)
+    softnerf_model = SelfModel.create(tiny(), box, np.array([[0.15, 0.2]] * 4), device="cpu")
+    assert softnerf_model.calibrate_surface(labelled_points(Data(), box, configs=1, points=100)) is None
     with pytest.raises(ValueError, match="no ground-truth meshes"):
         Data.mesh_path = lambda self, c: None
         labelled_points(Data(), model.scene_box)

@@ -7,7 +7,7 @@ import torch
 from softnerf.config import RenderConfig
 from softnerf.render.neus import render_neus, sample_along_rays
 from softnerf.render.rays import box_near_far, pixel_rays
-from softnerf.train.losses import eikonal_loss
+from softnerf.model.losses import eikonal_loss
 
 R = 0.5
 

@@ -110,7 +110,7 @@ def test_bad_input_is_refused_and_nothing_is_overwritten(tiny_data, tmp_path):
 
 
 def test_silhouette_bce_gradients_act_where_they_must():
-    from softnerf.train.losses import silhouette_loss
+    from softnerf.model.methods.trbst import silhouette_loss
 
     pixel = torch.tensor([0.0, 0.5, 1.7, 0.0, 0.5, 1.7], requires_grad=True)
     mask = torch.tensor([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])

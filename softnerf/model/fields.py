@@ -1,6 +1,6 @@
-"""Fields: the kinematic-aware SDF hash grid of SoftNeRF (Sec. II-B) and the TRBST baseline.
+"""The scene normalisation and SoftNeRF's field: the kinematic-aware SDF hash grid (Sec. II-B).
 
-Both work in the normalised scene frame: the scene box mapped to [-1, 1] along its longest side (one
+Fields work in the normalised scene frame: the scene box mapped to [-1, 1] along its longest side (one
 isotropic scale, so SDF values and gradients keep their meaning). `scene_scale` converts back to metres.
 """
 
@@ -12,8 +12,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from softnerf.config import FieldConfig, TRBSTConfig
-from softnerf.model.encoders import PositionalEncoding, make_hash_grid
+from softnerf.config import FieldConfig
+from softnerf.model.encoders import make_hash_grid
 
 
 class SceneNormalization(nn.Module):
@@ -61,8 +61,6 @@ def _mlp(dims: list[int], activation: type[nn.Module] = nn.ReLU) -> nn.Sequentia
 class KinematicSDFField(nn.Module):
     """SoftNeRF's field. F_k = K_phi(A) (kinematic encoder), (s, h) = D_tau(F_g(x), F_k) (Eq. 4),
     c = D_gamma(p, v, h) (Eq. 5), and the NeuS sharpness s of Phi_s (Eq. 6)."""
-
-    kind = "softnerf"
 
     def __init__(self, cfg: FieldConfig, num_cables: int):
         super().__init__()
@@ -139,49 +137,3 @@ class KinematicSDFField(nn.Module):
 
     def color(self, x: torch.Tensor, view_dirs: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
         return torch.sigmoid(self.color_decoder(torch.cat([x, view_dirs, h], dim=-1)))
-
-
-class TRBSTField(nn.Module):
-    """The TRBST baseline ("Teaching robots to build simulations of themselves"), as PAPER.md describes
-    it: positional encodings of the point and of the commands, a 2-layer ReLU branch (128 wide) each,
-    joined and decoded 256 -> 128 -> 32 -> 2 outputs (occupancy logit o1 and value o0)."""
-
-    kind = "trbst"
-
-    def __init__(self, cfg: TRBSTConfig, num_cables: int):
-        super().__init__()
-        if cfg.density_activation not in ("relu", "softplus"):
-            raise ValueError(
-                f"trbst.density_activation: expected 'relu' or 'softplus', got {cfg.density_activation!r}"
-            )
-        self.cfg = cfg
-        self.pos_encoding = PositionalEncoding(3, cfg.pos_frequencies)
-        self.cmd_encoding = PositionalEncoding(num_cables, cfg.cmd_frequencies)
-        w = cfg.branch_width
-        self.pos_branch = nn.Sequential(
-            nn.Linear(self.pos_encoding.output_dim, w), nn.ReLU(), nn.Linear(w, w), nn.ReLU()
-        )
-        self.cmd_branch = nn.Sequential(
-            nn.Linear(self.cmd_encoding.output_dim, w), nn.ReLU(), nn.Linear(w, w), nn.ReLU()
-        )
-        self.decoder = nn.Sequential(
-            nn.Linear(2 * w, 2 * w), nn.ReLU(), nn.Linear(2 * w, w), nn.ReLU(), nn.Linear(w, 32), nn.ReLU(),
-            nn.Linear(32, 2),
-        )  # fmt: skip
-        with torch.no_grad():
-            self.decoder[-1].bias[1] = cfg.init_density_bias
-
-    def density(self, o1: torch.Tensor) -> torch.Tensor:
-        """The non-negative density of the occupancy logit o1 (relu in TRBST; softplus by default)."""
-        return torch.relu(o1) if self.cfg.density_activation == "relu" else nn.functional.softplus(o1)
-
-    def kinematic_features(self, cables_normalized: torch.Tensor) -> torch.Tensor:
-        return self.cmd_branch(self.cmd_encoding(cables_normalized))
-
-    def raw(self, x: torch.Tensor, f_k: torch.Tensor) -> torch.Tensor:
-        """(N, 3) normalised points, (N, W) command features -> (N, 2): (o0 value, o1 occupancy logit)."""
-        return self.decoder(torch.cat([self.pos_branch(self.pos_encoding(x)), f_k], dim=-1))
-
-    def occupancy(self, x: torch.Tensor, f_k: torch.Tensor) -> torch.Tensor:
-        """alpha = 1 - exp(-density(o1)) in [0, 1): the TRBST opacity of a sample, used as its occupancy."""
-        return 1.0 - torch.exp(-self.density(self.raw(x, f_k)[:, 1]))

@@ -15,8 +15,10 @@ import numpy as np
 import torch
 
 from softnerf.config import Config
+from softnerf.data.labelled import LabelledPoints
 from softnerf.model.encoders import check_grid_device
-from softnerf.model.network import SelfModelNet
+from softnerf.model.methods import SelfModelNet, make_network
+from softnerf.render.mesh import extract_mesh
 from softnerf.render.rays import pixel_rays
 from softnerf.utils import atomic_write, resolve_device
 
@@ -28,7 +30,6 @@ class SelfModel:
 
     def __init__(self, net: SelfModelNet, cable_names: list[str] | None = None, meta: dict | None = None):
         self.net = net.eval()
-        self.config: Config = net.cfg
         self.cable_names = list(cable_names or [f"cable{i}" for i in range(net.num_cables)])
         self.meta = dict(meta or {})
 
@@ -43,11 +44,10 @@ class SelfModel:
         device: str | torch.device = "auto",
     ) -> SelfModel:
         dev = resolve_device(device)
-        net = SelfModelNet(config, scene_box, cable_length_range)
+        net = make_network(config, scene_box, cable_length_range)
         check_grid_device(net, dev)
         net = net.to(dev)
-        if config.method == "softnerf":
-            net.field.fit_initial_sphere(config.field.init_fit_steps)
+        net.initialize()
         return cls(net, cable_names)
 
     def checkpoint(self) -> dict[str, Any]:
@@ -77,7 +77,7 @@ class SelfModel:
         config = Config.from_dict(ckpt["config"], source=f"{source}:config")
         dev = resolve_device(device)
         try:  # e.g. a tcnn grid where tinycudann or CUDA is missing, or asked onto the CPU
-            net = SelfModelNet(config, np.asarray(ckpt["scene_box"]), np.asarray(ckpt["cable_length_range"]))
+            net = make_network(config, np.asarray(ckpt["scene_box"]), np.asarray(ckpt["cable_length_range"]))
             check_grid_device(net, dev)
         except ValueError as exc:
             raise ValueError(f"{source}: {exc}") from exc
@@ -110,8 +110,13 @@ class SelfModel:
         return next(self.net.parameters()).device
 
     @property
+    def config(self) -> Config:
+        """The model's config (its method's surface level included, once calibrated)."""
+        return self.net.cfg
+
+    @property
     def method(self) -> str:
-        return self.config.method
+        return self.net.name
 
     @property
     def num_cables(self) -> int:
@@ -168,8 +173,6 @@ class SelfModel:
     def mesh(self, cable_lengths: Any, resolution: int = 256, bounds: np.ndarray | None = None):
         """The predicted surface for one set of cable lengths: marching cubes on the zero level set
         (TRBST: on its occupancy threshold), in metres. An empty mesh if the model predicts nothing."""
-        from softnerf.eval.extract import extract_mesh
-
         c, single = self._cables(cable_lengths)
         if not single and c.shape[0] != 1:
             raise ValueError("mesh: one set of cable lengths at a time")
@@ -185,6 +188,16 @@ class SelfModel:
                 resolution=resolution,
                 device=self.device,
             )
+
+    def calibrate_surface(self, samples: LabelledPoints) -> dict[str, Any] | None:
+        """Choose the surface level of a method whose level is not fixed by construction (TRBST) on
+        labelled points (`softnerf.data.labelled`), and keep it. Returns {"level", "iou", "configs"},
+        or None (and nothing changed) for a method with a fixed level (SoftNeRF: SDF = 0)."""
+        if not self.net.calibrates_surface:
+            return None
+        values = self.net.calibration_values(samples, self.sdf)
+        found = self.net.calibrate_surface(values, samples.inside)
+        return None if found is None else {**found, "configs": samples.configs}
 
     def render(
         self, camera: Any, cable_lengths: Any, chunk: int = 4096, with_rgb: bool = True

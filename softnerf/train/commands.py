@@ -1,64 +1,68 @@
-"""`softnerf train`."""
+"""`softnerf train`: every field of `Config` is an option, nested as in the config tree."""
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated
+
+import tyro
+
+from softnerf.config import PRESETS, Config, preset
+from softnerf.train.trainer import train_run
 
 
-def train(
-    data: Path,
-    out: Path,
-    preset: Literal["paper", "fast", "tiny"] = "fast",
-    method: Literal["softnerf", "trbst"] = "softnerf",
-    iters: int | None = None,
-    device: str = "auto",
-    error_guide: bool = True,
-    resume: bool = False,
-    eikonal: Literal["analytic", "finite_difference"] | None = None,
-    seed: int = 0,
-    threads: int = 0,
-    color_loss_in_mask_only: bool = False,
-    hash_backend: Literal["torch", "tcnn"] = "torch",
-    progress: bool = True,
-) -> None:
+@dataclass
+class TrainCommand:
     """Train a self-model on a dataset written by `softnerf simulate` or `softnerf import-video`.
 
-    Args:
-        data: dataset folder (transforms.json, images/, masks/).
-        out: run folder: config.json, log.csv, checkpoints/last.pt, model.pt, summary.json.
-        preset: paper (the paper's numbers, for a GPU), fast (about 30 min on a 2-core CPU), tiny (tests).
-        method: softnerf (kinematic-aware SDF hash grid) or trbst (the baseline).
-        iters: number of iterations (default: the preset's).
-        device: auto (CUDA when available), cpu or cuda.
-        error_guide: error-guided adaptive pixel sampling; --no-error-guide is the paper's ablation.
-        resume: continue the run in --out from its last checkpoint (same options required).
-        eikonal: Eikonal gradients: analytic double-backward or finite differences (default: the preset's).
-        seed: seed of the initialisation and the data order.
-        threads: CPU threads (0 = all cores; on a busy machine 1 is much faster).
-        color_loss_in_mask_only: colour loss only inside the masks (real data with a textured background).
-        hash_backend: torch (pure PyTorch, CPU or CUDA) or tcnn (tinycudann, CUDA only, if installed; a
-            tcnn-trained model loads only where tinycudann does).
-        progress: show a progress bar.
-    """
-    from softnerf.config import preset as make_preset
-    from softnerf.train.trainer import train_run
+    The config starts from `--preset` (paper: the paper's numbers, for a GPU; fast: a 2-core CPU; tiny:
+    tests) or from a saved `--config` file, and any field of it can be set below, e.g.
+    `--train.w-mask 0.2 --field.hash-grid.n-levels 12 --method trbst --train.no-error-guide`."""
 
-    cfg = make_preset(preset)
-    cfg.method = method
-    if iters is not None:
-        cfg.train.iters = iters
-    cfg.train.error_guide = error_guide
-    if eikonal is not None:
-        cfg.train.eikonal = eikonal
-    cfg.train.seed = seed
-    cfg.train.threads = threads
-    cfg.train.color_loss_in_mask_only = color_loss_in_mask_only
-    cfg.field.hash_grid.backend = hash_backend
-    model = train_run(data, out, cfg, device=device, resume=resume, progress=progress)
+    data: Path
+    """dataset folder (transforms.json, images/, masks/)."""
+    out: Path
+    """run folder: config.json, log.csv, checkpoints/last.pt, model.pt, summary.json."""
+    config_file: Annotated[Path | None, tyro.conf.arg(name="config")] = None
+    """start from this saved config (e.g. RUN/config.json) instead of the preset; options still apply."""
+    config: Annotated[Config, tyro.conf.arg(name="")] = dataclasses.field(default_factory=Config)
+    device: str = "auto"
+    """auto (CUDA when available), cpu or cuda."""
+    resume: bool = False
+    """continue the run in --out from its last checkpoint (the same config required)."""
+    progress: bool = True
+    """show a progress bar."""
+
+
+def base_config(args: list[str]) -> tuple[Config, Path | None]:
+    """The config the options apply to: `--config FILE` if given, else `--preset NAME` (default fast)."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset", choices=sorted(PRESETS), default="fast")
+    pre.add_argument("--config", type=Path, default=None)
+    known, _ = pre.parse_known_args(args)
+    if known.config is not None:
+        return Config.load(known.config), known.config
+    return preset(known.preset), None
+
+
+def parse(args: list[str], prog: str = "softnerf train") -> TrainCommand:
+    cfg, config_file = base_config(args)
+    default = TrainCommand(data=tyro.MISSING, out=tyro.MISSING, config_file=config_file, config=cfg)  # type: ignore[arg-type]
+    return tyro.cli(TrainCommand, args=args, default=default, prog=prog)
+
+
+def train(args: list[str], prog: str = "softnerf train") -> None:
+    cmd = parse(args, prog)
+    model = train_run(cmd.data, cmd.out, cmd.config, device=cmd.device, resume=cmd.resume, progress=cmd.progress)
     err = model.meta.get("train_error", {})
     print(
         f"trained {model.method} for {model.meta.get('iterations')} iterations in "
         f"{model.meta.get('train_seconds', 0):.0f} s; mask MSE on training views (1/N res): "
-        f"{err.get('mask_mse_down', float('nan')):.4f}; model: {Path(out) / 'model.pt'}"
+        f"{err.get('mask_mse_down', float('nan')):.4f}; model: {Path(cmd.out) / 'model.pt'}"
     )
+
+
+train.parses_own_args = True  # type: ignore[attr-defined]

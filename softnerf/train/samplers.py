@@ -9,9 +9,9 @@ its error, then a pixel inside it uniformly, which is exactly a draw from the up
 
 from __future__ import annotations
 
-import math
-
 import torch
+
+from softnerf.data.blocks import block_area, block_average, block_centres, block_grid
 
 
 class UniformPixelSampler:
@@ -30,7 +30,7 @@ class UniformPixelSampler:
 class ErrorGuidedPixelSampler:
     def __init__(self, n_images: int, height: int, width: int, downsample: int, floor: float = 1e-3):
         self.height, self.width, self.N = height, width, downsample
-        self.h, self.w = math.ceil(height / downsample), math.ceil(width / downsample)
+        self.h, self.w = block_grid(height, width, downsample)
         self.floor = floor
         self.error_maps = torch.ones(n_images, self.h, self.w)
         self.updated_at = torch.full((n_images,), -1, dtype=torch.long)  # iteration of the last refresh
@@ -40,26 +40,12 @@ class ErrorGuidedPixelSampler:
         return bool((self.updated_at >= 0).any())
 
     def block_pixels(self) -> torch.Tensor:
-        """(h * w, 2) pixel coordinates (column, row) of the blocks' centres, fractional, such that the
-        ray-generator's +0.5 lands on the block centre."""
-        rows = torch.arange(self.h, dtype=torch.float32) * self.N + min(self.N, self.height) / 2 - 0.5
-        cols = torch.arange(self.w, dtype=torch.float32) * self.N + min(self.N, self.width) / 2 - 0.5
-        rr, cc = torch.meshgrid(
-            rows.clamp(max=self.height - 1), cols.clamp(max=self.width - 1), indexing="ij"
-        )
-        return torch.stack([cc.reshape(-1), rr.reshape(-1)], dim=-1)
+        """(h * w, 2) pixel coordinates (column, row) of the blocks' centres (`block_centres`)."""
+        return block_centres(self.height, self.width, self.N)
 
     def downsample_mask(self, mask: torch.Tensor) -> torch.Tensor:
         """(H, W) bool/uint8 mask -> (h, w) block averages in [0, 1]."""
-        m = mask.float()[None, None]
-        pad_h, pad_w = self.h * self.N - self.height, self.w * self.N - self.width
-        if pad_h or pad_w:  # blocks at the border average only their real pixels
-            ones = torch.nn.functional.pad(torch.ones_like(m), (0, pad_w, 0, pad_h))
-            m = torch.nn.functional.pad(m, (0, pad_w, 0, pad_h))
-            return (torch.nn.functional.avg_pool2d(m, self.N) / torch.nn.functional.avg_pool2d(ones, self.N))[
-                0, 0
-            ]
-        return torch.nn.functional.avg_pool2d(m, self.N)[0, 0]
+        return block_average(mask, self.N)
 
     def update(
         self, image_id: int, rendered_down: torch.Tensor, mask_down: torch.Tensor, iteration: int
@@ -89,9 +75,7 @@ class ErrorGuidedPixelSampler:
         return torch.stack([ids, cols, rows], dim=-1).reshape(-1, 3)
 
     def _block_area(self) -> torch.Tensor:
-        rows = (self.height - torch.arange(self.h) * self.N).clamp(max=self.N)
-        cols = (self.width - torch.arange(self.w) * self.N).clamp(max=self.N)
-        return (rows[:, None] * cols[None, :]).float()
+        return block_area(self.height, self.width, self.N)
 
     def state_dict(self) -> dict:
         return {"error_maps": self.error_maps.clone(), "updated_at": self.updated_at.clone()}

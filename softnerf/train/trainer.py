@@ -23,11 +23,14 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from softnerf.config import Config
+from softnerf.data import load_dataset
+from softnerf.data.labelled import configs_with_meshes, labelled_points
+from softnerf.model.losses import psnr
 from softnerf.model.selfmodel import SelfModel
 from softnerf.render.rays import pixel_rays
-from softnerf.train.losses import color_loss, eikonal_loss, mask_loss, psnr, silhouette_loss
 from softnerf.train.samplers import ErrorGuidedPixelSampler, UniformPixelSampler
 from softnerf.utils import atomic_write, atomic_write_text, resolve_device, setup_cpu
 
@@ -155,7 +158,7 @@ class Trainer:
         return t.lr_final_ratio + (1 - t.lr_final_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
 
     def active_levels(self, it: int) -> int:
-        grid = getattr(self.net.field, "hash_grid", None)
+        grid = self.net.hash_grid
         if grid is None:
             return 0
         if not self.tcfg.progressive_levels:
@@ -193,7 +196,7 @@ class Trainer:
         self.net.train()
         for group in self.optimizer.param_groups:
             group["lr"] = group["base_lr"] * self.lr_factor(it)
-        grid = getattr(self.net.field, "hash_grid", None)
+        grid = self.net.hash_grid
         if grid is not None:
             grid.set_active_levels(self.active_levels(it))
 
@@ -203,24 +206,16 @@ class Trainer:
             batch["rays_o"], batch["rays_d"], f_k, training=True,
             cos_anneal_ratio=min(1.0, it / max(1, t.cos_anneal_iters)), gradient=t.eikonal, fd_eps=t.fd_eps,
         )  # fmt: skip
-        if self.net.method == "trbst":  # TRBST: the silhouette only
-            l_mask = silhouette_loss(out.mask, batch["mask"], self.cfg.trbst.mask_loss)
-            l_color = l_eik = torch.zeros((), device=self.device)
-            loss = l_mask
-        else:
-            weight = batch["mask"] if t.color_loss_in_mask_only else None
-            l_color = color_loss(out.rgb, batch["rgb"], weight)  # Eq. 3
-            l_eik = eikonal_loss(out.gradients, out.inside)  # Eq. 7
-            l_mask = mask_loss(out.mask, batch["mask"])  # Eq. 8
-            loss = t.w_color * l_color + t.w_eikonal * l_eik + t.w_mask * l_mask  # Eq. 9
+        terms = self.net.losses(out, batch, t)
+        loss = sum(weight * value for weight, value in terms.values())  # Eq. 9 for SoftNeRF
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
         self.iteration += 1
         with torch.no_grad():
+            term = {k: float(terms[k][1]) if k in terms else 0.0 for k in ("color", "eikonal", "mask")}
             return StepStats(
-                loss=float(loss), color=float(l_color), eikonal=float(l_eik), mask=float(l_mask),
-                psnr=psnr(out.rgb.clamp(0, 1), batch["rgb"]),
+                loss=float(loss), **term, psnr=psnr(out.rgb.clamp(0, 1), batch["rgb"]),
                 mask_error=float((out.mask.clamp(0, 1) - batch["mask"]).abs().mean()),
             )  # fmt: skip
 
@@ -292,8 +287,6 @@ class Trainer:
 
     # -- the loop --------------------------------------------------------------------------------
     def train(self, iters: int | None = None) -> SelfModel:
-        from tqdm import tqdm
-
         t = self.tcfg
         total = t.iters if iters is None else iters
         log_path = self.out / "log.csv" if self.out is not None else None
@@ -330,12 +323,11 @@ class Trainer:
 
     def _log_row(self, acc: list[StepStats]) -> dict[str, float]:
         mean = {k: float(np.mean([getattr(s, k) for s in acc])) for k in StepStats.__dataclass_fields__}
-        field = self.net.field
         return {
             "iter": self.iteration,
             "seconds": round(self.elapsed, 3),
             **{k: round(v, 6) for k, v in mean.items()},
-            "inv_s": round(float(field.inv_s().detach()), 3) if hasattr(field, "inv_s") else 0.0,
+            "inv_s": round(self.net.sharpness(), 3),
             "levels": self.active_levels(self.iteration - 1),
             "lr": self.optimizer.param_groups[-1]["lr"],
         }
@@ -373,8 +365,6 @@ def train_run(
 ) -> SelfModel:
     """Train into a run folder: RUN/config.json, RUN/log.csv, RUN/checkpoints/last.pt, RUN/model.pt,
     RUN/summary.json. Refuses to overwrite a run; `resume` continues its last checkpoint."""
-    from softnerf.data import load_dataset
-
     out = Path(out)
     dataset = load_dataset(data)
     ckpt = out / "checkpoints" / "last.pt"
@@ -397,17 +387,25 @@ def train_run(
     else:
         config.save(cfg_path)
         atomic_write_text(out / "dataset.json", json.dumps({"data": str(Path(data).resolve())}, indent=2))
-    model = trainer.train()
+    trainer.train()
+    return finish_run(trainer, dataset)
+
+
+def finish_run(trainer: Trainer, dataset: Any) -> SelfModel:
+    """The end of a training into a run folder: the model's own error on its training images (the
+    reference of damage detection) in meta["train_error"]; the surface level of a method that
+    calibrates it, when the training split has ground-truth meshes, in meta["occupancy_level"]; then
+    RUN/model.pt and RUN/summary.json."""
+    model, out = trainer.model, trainer.out
     summary = training_summary(trainer)
     model.meta["train_error"] = summary
-    from softnerf.eval.calibrate import calibrate_if_possible
-
-    level = calibrate_if_possible(model, dataset)  # TRBST on simulated data: its shape's level
-    if level is not None:
+    if model.net.calibrates_surface and configs_with_meshes(dataset, "train"):
+        level = model.calibrate_surface(labelled_points(dataset, model.scene_box, "train"))
         model.meta["occupancy_level"] = level
-        print(f"TRBST occupancy level {level['level']:.3g} (inside IoU {level['iou']:.3f} on train meshes)")
-    model.save(out / "model.pt")
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+        print(f"{model.method} surface level {level['level']:.3g} (inside IoU {level['iou']:.3f} on train meshes)")
+    if out is not None:
+        model.save(out / "model.pt")
+        atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
     return model
 
 

@@ -1,0 +1,135 @@
+"""The interface every self-model method implements, and what all of them share.
+
+A method is a network class: it owns its field, its render call, its losses and the level of its
+surface. Rays and points come in metres (the dataset's world frame); everything inside runs in the
+normalised scene frame (`SceneNormalization`). The trainer only sums the weighted losses a method
+returns, and nothing outside the method classes asks which method it holds.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from torch import nn
+
+from softnerf.config import Config, RenderConfig, TrainConfig
+from softnerf.data.labelled import LabelledPoints
+from softnerf.model.fields import SceneNormalization
+from softnerf.render.neus import RenderOutput
+from softnerf.render.rays import box_near_far
+
+# name -> (weight, value) of each loss term of a step; the trainer minimises sum(weight * value)
+Losses = dict[str, tuple[float, torch.Tensor]]
+
+
+class SelfModelNet(nn.Module):
+    """Scene normalisation, a learned background colour and a method's field (`self.field`)."""
+
+    name: ClassVar[str] = ""
+    # whether `sdf` is a signed distance (scaled back to metres) or a level function without units
+    sdf_is_metric: ClassVar[bool] = True
+
+    def __init__(self, cfg: Config, scene_box: np.ndarray, cable_length_range: np.ndarray):
+        super().__init__()
+        self.cfg = cfg
+        self.norm = SceneNormalization(scene_box, cable_length_range)
+        self.field: nn.Module = self.make_field()
+        self.background = nn.Parameter(torch.full((3,), 0.5))  # learned background colour (logit space)
+
+    # -- what a method defines ------------------------------------------------------------------
+    def make_field(self) -> nn.Module:
+        raise NotImplementedError
+
+    def sdf_normalized(self, x: torch.Tensor, f_k: torch.Tensor) -> torch.Tensor:
+        """(N, 3) normalised points, (N, K) kinematic features -> (N,): negative inside, zero on the
+        surface, in normalised units when `sdf_is_metric`."""
+        raise NotImplementedError
+
+    def render_rays(
+        self,
+        rays_o: torch.Tensor,
+        rays_d: torch.Tensor,
+        f_k: torch.Tensor,
+        training: bool,
+        cos_anneal_ratio: float = 1.0,
+        gradient: str = "analytic",
+        fd_eps: float = 1e-3,
+        render_cfg: RenderConfig | None = None,
+    ) -> RenderOutput:
+        """Render rays (metres, world frame); f_k: (R, K) kinematic features per ray."""
+        raise NotImplementedError
+
+    def render_mask(
+        self, rays_o: torch.Tensor, rays_d: torch.Tensor, f_k: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mask (R,) in [0, 1] and depth (R,) in metres of rays, no colour, no gradients; f_k (R, K)
+        or (1, K). Used by the error maps, evaluation and damage detection."""
+        raise NotImplementedError
+
+    def losses(self, out: RenderOutput, batch: dict[str, torch.Tensor], train: TrainConfig) -> Losses:
+        """The weighted loss terms of one training step."""
+        raise NotImplementedError
+
+    def initialize(self) -> None:
+        """Called once on a new model, before training (e.g. a geometric initialisation)."""
+
+    @property
+    def hash_grid(self) -> nn.Module | None:
+        """The field's hash grid, for progressive levels and its learning rate; None without one."""
+        return None
+
+    def sharpness(self) -> float:
+        """The renderer's learned sharpness for the training log (0 when the method has none)."""
+        return 0.0
+
+    # the surface level: fixed by construction unless a method calibrates it on labelled points
+    calibrates_surface: ClassVar[bool] = False
+
+    def calibrate_surface(self, values: np.ndarray, inside: np.ndarray) -> dict[str, Any] | None:
+        """Choose the surface level from the field's `values` at labelled points; None when fixed."""
+        return None
+
+    def calibration_values(self, samples: LabelledPoints, sdf: Any) -> np.ndarray:
+        """The values `calibrate_surface` scores, from `sdf(points, cables)` at the labelled points."""
+        raise NotImplementedError
+
+    # -- shared ---------------------------------------------------------------------------------
+    @property
+    def method(self) -> str:
+        return self.name
+
+    @property
+    def num_cables(self) -> int:
+        return self.norm.num_cables
+
+    def kinematic_features(self, cable_lengths: torch.Tensor) -> torch.Tensor:
+        """(B, C) cable lengths in metres -> F_k (B, K)."""
+        if cable_lengths.shape[-1] != self.num_cables:
+            raise ValueError(
+                f"cable_lengths: the model has {self.num_cables} cables, got {cable_lengths.shape[-1]} values"
+            )
+        return self.field.kinematic_features(self.norm.cables(cable_lengths))
+
+    def inside_box(self, x: torch.Tensor) -> torch.Tensor:
+        box = self.norm.box_normalized()
+        return ((x >= box[0]) & (x <= box[1])).all(dim=-1)
+
+    def sdf(self, points: torch.Tensor, f_k: torch.Tensor) -> torch.Tensor:
+        """points (P, 3) metres, f_k (B, K) -> (B, P); metres when `sdf_is_metric`."""
+        B, P = f_k.shape[0], points.shape[0]
+        x = self.norm.points(points)
+        xs = x[None].expand(B, P, 3).reshape(-1, 3)
+        fk = f_k[:, None, :].expand(B, P, f_k.shape[-1]).reshape(B * P, -1)
+        out = self.sdf_normalized(xs, fk).reshape(B, P)
+        return out * self.norm.scale if self.sdf_is_metric else out
+
+    def near_far(
+        self, o: torch.Tensor, d: torch.Tensor, box_margin: float
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Near/far of normalised rays in the scene box grown by `box_margin` of its size per side."""
+        box = self.norm.box_normalized()
+        margin = (box[1] - box[0]) * box_margin
+        near, far, _ = box_near_far(o, d, torch.stack([box[0] - margin, box[1] + margin]))
+        return near, far
