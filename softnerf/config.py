@@ -27,7 +27,9 @@ def _check(prefix: str, obj: Any, rules: dict[str, tuple[Any, str]]) -> None:
         choices = get_args(hints[f.name]) if getattr(hints[f.name], "__origin__", None) is Literal else ()
         value = getattr(obj, f.name)
         if choices and value not in choices:
-            raise ValueError(f"{prefix}{f.name}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
+            raise ValueError(
+                f"{prefix}{f.name}: expected one of {', '.join(map(repr, choices))}, got {value!r}"
+            )
     for name, (ok, wanted) in rules.items():
         value = getattr(obj, name)
         if isinstance(value, bool) or not ok(value):
@@ -144,7 +146,9 @@ class RenderConfig:
         })  # fmt: skip
         keep = self.n_uniform_render
         if keep is not None and not (isinstance(keep, int) and 2 <= keep <= self.n_uniform):
-            raise ValueError(f"render.n_uniform_render: expected None or an integer in 2..n_uniform, got {keep!r}")
+            raise ValueError(
+                f"render.n_uniform_render: expected None or an integer in 2..n_uniform, got {keep!r}"
+            )
 
 
 @dataclass
@@ -187,9 +191,11 @@ class TrainConfig:
                 "iters", "rays_per_image", "images_per_iter", "error_downsample", "error_refresh_every",
                 "log_every", "checkpoint_every", "level_every", "start_levels")},
             **{k: (_at_least(0), "an integer >= 0") for k in (
-                "warmup_iters", "cos_anneal_iters", "coarse_iters", "error_refresh_images", "seed", "threads")},
+                "warmup_iters", "cos_anneal_iters", "coarse_iters", "error_refresh_images", "seed",
+                "threads")},
             **{k: (_positive, "a number > 0") for k in ("lr", "lr_mlp", "fd_eps")},
-            **{k: (_non_negative, "a number >= 0") for k in ("w_color", "w_eikonal", "w_mask", "error_floor")},
+            **{k: (_non_negative, "a number >= 0") for k in (
+                "w_color", "w_eikonal", "w_mask", "error_floor")},
             "lr_final_ratio": (lambda v: isinstance(v, int | float) and 0 <= v <= 1, "a number in [0, 1]"),
             "n_error_rays": (lambda v: isinstance(v, int) and 0 <= v <= self.rays_per_image,
                              f"an integer in 0..rays_per_image ({self.rays_per_image})"),

@@ -221,8 +221,10 @@ def test_tcnn_backend_errors(monkeypatch, tmp_path):
     cfg = HashGridConfig(features_per_level=3, backend="tcnn")
     with pytest.raises(ValueError, match="features_per_level: tinycudann supports 1, 2, 4 or 8"):
         encoders.make_hash_grid(cfg)
-    with pytest.raises(ValueError, match="backend: expected 'torch' or 'tcnn', got 'cuda'"):
-        encoders.make_hash_grid(HashGridConfig(backend="cuda"))
+    with pytest.raises(
+        ValueError, match="field.hash_grid.backend: expected one of 'torch', 'tcnn', got 'cuda'"
+    ):
+        HashGridConfig(backend="cuda")
     if _tcnn_on_cuda():
         pytest.skip("tinycudann and CUDA are here: the missing-backend message cannot be shown")
     with pytest.raises(ValueError, match="backend is 'tcnn'"):

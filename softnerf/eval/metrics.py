@@ -28,6 +28,8 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from softnerf.utils import keep_denormals
+
 log = logging.getLogger(__name__)
 
 DEFAULT_POINTS = 50_000
@@ -80,8 +82,6 @@ def nearest_distances(
     the cloud, which errs by at most the subsample's spacing (small against distances over `bound`).
     Queries from inside a blob-like closed shell of points remain slow (each visits much of the tree),
     which is why the default sample count is 50k."""
-    from softnerf.utils import keep_denormals
-
     with keep_denormals():
         d, _ = cKDTree(cloud, balanced_tree=False).query(queries, distance_upper_bound=bound)
     far = ~np.isfinite(d)

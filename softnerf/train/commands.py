@@ -56,7 +56,9 @@ def parse(args: list[str], prog: str = "softnerf train") -> TrainCommand:
 
 def train(args: list[str], prog: str = "softnerf train") -> None:
     cmd = parse(args, prog)
-    model = train_run(cmd.data, cmd.out, cmd.config, device=cmd.device, resume=cmd.resume, progress=cmd.progress)
+    model = train_run(
+        cmd.data, cmd.out, cmd.config, device=cmd.device, resume=cmd.resume, progress=cmd.progress
+    )
     err = model.meta.get("train_error", {})
     print(
         f"trained {model.method} for {model.meta.get('iterations')} iterations in "

@@ -402,7 +402,10 @@ def finish_run(trainer: Trainer, dataset: Any) -> SelfModel:
     if model.net.calibrates_surface and configs_with_meshes(dataset, "train"):
         level = model.calibrate_surface(labelled_points(dataset, model.scene_box, "train"))
         model.meta["occupancy_level"] = level
-        print(f"{model.method} surface level {level['level']:.3g} (inside IoU {level['iou']:.3f} on train meshes)")
+        print(
+            f"{model.method} surface level {level['level']:.3g} "
+            f"(inside IoU {level['iou']:.3f} on train meshes)"
+        )
     if out is not None:
         model.save(out / "model.pt")
         atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))

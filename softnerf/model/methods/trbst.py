@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from softnerf.config import RenderConfig, TRBSTConfig, TrainConfig
+from softnerf.config import RenderConfig, TrainConfig, TRBSTConfig
 from softnerf.data.labelled import LabelledPoints
 from softnerf.model.encoders import PositionalEncoding
 from softnerf.model.methods.base import Losses, SelfModelNet
@@ -146,7 +146,9 @@ class TRBST(SelfModelNet):
 
     def calibration_values(self, samples: LabelledPoints, sdf: Any) -> np.ndarray:
         with torch.no_grad():
-            values = [np.asarray(sdf(p, c), dtype=np.float64) for p, c in zip(samples.points, samples.cable_lengths)]
+            values = [
+                np.asarray(sdf(p, c), dtype=np.float64) for p, c in zip(samples.points, samples.cable_lengths)
+            ]
         return self.surface_level - np.concatenate(values)  # the occupancy: sdf is level - occupancy
 
     def calibrate_surface(self, values: np.ndarray, inside: np.ndarray) -> dict[str, Any] | None:
@@ -154,10 +156,11 @@ class TRBST(SelfModelNet):
         network's own copy of the config, so it is saved with the model and a trainer's config object
         is left as it was). An empty field keeps its level."""
         iou = level_iou(values, inside, CANDIDATE_LEVELS)
+        level = self.surface_level
         best = int(np.argmax(iou))
         if iou[best] == 0.0:
-            log.warning("TRBST surface level: the field is empty at every level; keeping %g", self.surface_level)
-            return {"level": self.surface_level, "iou": 0.0}
+            log.warning("TRBST surface level: the field is empty at every level; keeping %g", level)
+            return {"level": level, "iou": 0.0}
         cfg = copy.deepcopy(self.cfg)
         cfg.trbst.occupancy_threshold = float(CANDIDATE_LEVELS[best])
         self.cfg = cfg
