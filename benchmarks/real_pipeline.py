@@ -242,7 +242,7 @@ def main() -> None:
     ap.add_argument("--pictures", type=Path, default=Path("docs/results/real_pipeline"))
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
-
+    # softnerf (and with it torch) is imported only now, so that the thread setting above takes effect.
     from softnerf.data import load_dataset
     from softnerf.data.capture import (
         CaptureSettings,
@@ -254,6 +254,7 @@ def main() -> None:
     )
     from softnerf.data.real.colmap import SfMOptions
     from softnerf.data.real.importer import ImportOptions, import_capture
+    from softnerf.utils import write_json
 
     times: dict[str, float] = {}
     work = args.work
@@ -367,8 +368,7 @@ def main() -> None:
         "import": import_report,
         "held_out": results,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(doc, indent=2, default=str) + "\n")
+    write_json(args.out, doc)
     print(f"wrote {args.out}")
 
 

@@ -1,7 +1,7 @@
 """Speed of `softnerf simulate` for a preset: seconds per configuration (mechanics) and per image
 (rendering + PNG writing), measured on a subset and extrapolated to the whole preset.
 
-    .venv/bin/python benchmarks/simulate_speed.py [--preset default] [--configs 12] [--workers 2] [--full]
+    .venv/bin/python benchmarks/simulate_speed.py [--preset fast] [--configs 12] [--workers 2] [--full]
 
 --full also generates the whole preset's dataset (in a temporary folder) and times it end to end.
 Prints a table and writes JSON (default benchmarks/simulate_speed.json).
@@ -21,6 +21,18 @@ from pathlib import Path
 
 import numpy as np
 
+from softnerf.data.dataset import view_name
+from softnerf.data.raycast import RayCaster, robot_surface
+from softnerf.data.simulate import (
+    PRESETS,
+    _RenderJob,
+    _run_jobs,
+    dataset_cameras,
+    sample_cable_lengths,
+    simulate_dataset,
+)
+from softnerf.robot import TrunkSpec, simulate_shapes, workspace_box
+
 _CPU: dict[str, float] = {}
 
 
@@ -39,13 +51,8 @@ def _timed(fn, *args, **kwargs):
 
 
 def main() -> None:
-    from softnerf.data.dataset import view_name
-    from softnerf.data.raycast import RayCaster, robot_surface
-    from softnerf.data.simulate import PRESETS, _RenderJob, _run_jobs, dataset_cameras, sample_cable_lengths
-    from softnerf.robot import TrunkSpec, simulate_shapes
-
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--preset", default="default", choices=sorted(PRESETS))
+    parser.add_argument("--preset", default="fast", choices=sorted(PRESETS))
     parser.add_argument("--configs", type=int, default=12, help="configurations in the measured subset")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     parser.add_argument("--full", action="store_true", help="also time the whole preset end to end")
@@ -54,8 +61,7 @@ def main() -> None:
 
     preset = PRESETS[args.preset]
     spec = TrunkSpec()
-    _, t_box = _timed(spec.workspace_box)
-    box = spec.workspace_box()
+    box, t_box = _timed(workspace_box, spec)
     cameras, _ = dataset_cameras(box, preset.views, preset.resolution)
     n = min(args.configs, preset.configs)
     lengths = sample_cable_lengths(spec.cable_length_range, preset.configs, seed=0)[:n]
@@ -118,8 +124,6 @@ def main() -> None:
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
     }
     if args.full:
-        from softnerf.data.simulate import simulate_dataset
-
         root = Path(tempfile.mkdtemp(prefix="simulate_full."))
         try:
             _, t_full = _timed(

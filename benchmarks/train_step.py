@@ -65,7 +65,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = args.data
         if root is None:
-            root = simulate_dataset(Path(tmp) / "d", preset="default", configs=4, views=8, test_configs=1,
+            root = simulate_dataset(Path(tmp) / "d", preset="fast", configs=4, views=8, test_configs=1,
                                     progress=False)  # fmt: skip
         dataset = load_dataset(root)
         rows = [bench(dataset, name, args.steps, args.device) for name in args.presets.split(",")]

@@ -15,7 +15,16 @@ import pytest
 import trimesh
 from PIL import Image
 
-from softnerf.data import Camera, DatasetError, DatasetWriter, camera_rig, load_dataset, look_at
+from softnerf.cli import main
+from softnerf.data import (
+    Camera,
+    DatasetError,
+    DatasetWriter,
+    camera_rig,
+    load_dataset,
+    look_at,
+    simulate_dataset,
+)
 from softnerf.data.raycast import RayCaster, make_backdrop, mask_from_colour, render_mesh, robot_surface
 from softnerf.data.simulate import choose_test_configs, sample_cable_lengths
 
@@ -435,8 +444,6 @@ def _rasterise(mesh: trimesh.Trimesh, frame: dict, intr: dict) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def tiny_dataset(tmp_path_factory) -> Path:
-    from softnerf.data import simulate_dataset
-
     out = tmp_path_factory.mktemp("sim") / "tiny"
     simulate_dataset(out, preset="tiny", seed=7, progress=False, workers=1, depth=True)
     return out
@@ -476,8 +483,6 @@ def test_simulated_dataset_contents(tiny_dataset):
 
 
 def test_simulate_is_deterministic_and_refuses_overwrite(tmp_path):
-    from softnerf.data import simulate_dataset
-
     kw = dict(preset="tiny", configs=3, views=2, resolution=24, test_configs=1, progress=False, workers=1)
     a = simulate_dataset(tmp_path / "a", seed=5, **kw)
     b = simulate_dataset(tmp_path / "b", seed=5, **kw)
@@ -493,8 +498,6 @@ def test_simulate_is_deterministic_and_refuses_overwrite(tmp_path):
 
 
 def test_damaged_dataset_shares_commands_box_and_cameras(tmp_path):
-    from softnerf.data import simulate_dataset
-
     kw = dict(preset="tiny", configs=2, views=2, resolution=24, test_configs=1, progress=False, workers=1)
     intact = load_dataset(simulate_dataset(tmp_path / "intact", seed=2, **kw))
     damaged = load_dataset(simulate_dataset(tmp_path / "damaged", seed=2, damage=2, **kw))
@@ -532,8 +535,6 @@ def test_per_frame_intrinsics_roundtrip(tmp_path):
 
 
 def test_simulate_command_line(tmp_path, capsys):
-    from softnerf.cli import main
-
     args = ["simulate", "--out", str(tmp_path / "ds"), "--preset", "tiny", "--configs", "2", "--views", "2"]
     args += ["--resolution", "16", "--test-configs", "1", "--workers", "1"]
     main(args)

@@ -18,28 +18,44 @@ import numpy as np
 import pytest
 import trimesh
 
+from softnerf.cli import main
 from softnerf.data import Camera, load_dataset, look_at
-from softnerf.data.real.colmap import (
+from softnerf.data.capture import (
+    CaptureSettings,
+    HandheldPath,
+    PhoneCamera,
+    load_capture_truth,
+    pose_errors,
+    simulate_capture,
+    umeyama,
+)
+from softnerf.data.real.colmap import SfMOptions, reference_pairs
+from softnerf.data.real.importer import (
+    CaptureError,
+    ImportOptions,
+    _Actuation,
+    _check_registered,
+    find_sources,
+    import_capture,
+    read_cables_csv,
+)
+from softnerf.data.real.normalize import (
     Normalization,
+    focus_point,
+    point_set_diameter,
+    up_direction,
+    visual_hull,
+)
+from softnerf.data.real.poses import (
     PoseResult,
     SfMError,
     c2w_from_cam_from_world,
     cam_from_world_from_c2w,
-    focus_point,
     intrinsics_from_colmap,
-    point_set_diameter,
-    reference_pairs,
-    up_direction,
-    visual_hull,
 )
-from softnerf.data.real.importer import (
-    CaptureError,
-    _Actuation,
-    _check_registered,
-    find_sources,
-    read_cables_csv,
-)
-from softnerf.data.real.video import choose_frames
+from softnerf.data.real.segment import ColorKey, GrabCut, make_segmenter, sam_prompts
+from softnerf.data.real.undistort import undistort
+from softnerf.data.real.video import VideoError, choose_frames
 
 HAVE_REAL = all(importlib.util.find_spec(m) is not None for m in ("cv2", "pycolmap", "imageio_ffmpeg"))
 needs_real = pytest.mark.skipif(
@@ -235,8 +251,6 @@ def test_reference_pairs() -> None:
 # ---------------------------------------------------------------- segmentation and undistortion
 @needs_real
 def test_color_key_on_a_saturated_background() -> None:
-    from softnerf.data.real.segment import ColorKey, GrabCut
-
     rng = np.random.default_rng(0)
     h, w = 120, 200
     yy, xx = np.mgrid[:h, :w]
@@ -260,8 +274,6 @@ def test_color_key_on_a_saturated_background() -> None:
 def test_color_key_when_the_robot_reaches_the_frame_edge() -> None:
     import cv2
 
-    from softnerf.data.real.segment import ColorKey
-
     rng = np.random.default_rng(1)
     h, w = 120, 200
     yy, xx = np.mgrid[:h, :w]
@@ -284,8 +296,6 @@ def test_color_key_when_the_robot_reaches_the_frame_edge() -> None:
 
 @needs_real
 def test_sam_is_never_downloaded(tmp_path: Path) -> None:
-    from softnerf.data.real.segment import make_segmenter, sam_prompts
-
     with pytest.raises(ValueError, match="sam_checkpoint: .*never downloads"):
         make_segmenter("sam")
     with pytest.raises(FileNotFoundError, match="sam_vit_b.pth: SAM checkpoint not found"):
@@ -299,8 +309,6 @@ def test_sam_is_never_downloaded(tmp_path: Path) -> None:
 
 @needs_real
 def test_undistort_onto_the_pinhole_camera() -> None:
-    from softnerf.data.real.colmap import undistort
-
     c2w = np.eye(4)
     cam = Camera(c2w=c2w, fx=150.0, fy=150.0, cx=100.0, cy=75.0, width=200, height=150, k1=-0.15, k2=0.02)
     # The distorted image of a pattern that is smooth in ideal (pinhole) normalised coordinates.
@@ -328,8 +336,6 @@ ACTUATIONS, VIDEO_FRAMES, KEPT = 3, 30, 10
 def capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
     if not HAVE_REAL:
         pytest.skip("needs the `real` extra")
-    from softnerf.data.capture import CaptureSettings, HandheldPath, PhoneCamera, simulate_capture
-
     settings = CaptureSettings(
         actuations=ACTUATIONS,
         path=HandheldPath(frames=VIDEO_FRAMES),
@@ -339,16 +345,11 @@ def capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _options(**kw):
-    from softnerf.data.real.colmap import SfMOptions
-    from softnerf.data.real.importer import ImportOptions
-
     return ImportOptions(frames=KEPT, sfm=SfMOptions(threads=1, first_octave=0), **kw)
 
 
 @pytest.fixture(scope="module")
 def imported(capture: Path) -> Path:
-    from softnerf.data.real.importer import import_capture
-
     out = capture.parent / "dataset"
     return import_capture(
         out, capture / "cables.csv", capture / "videos", _options(test_configs=("c002",)), log=None
@@ -356,8 +357,6 @@ def imported(capture: Path) -> Path:
 
 
 def test_capture_layout(capture: Path) -> None:
-    from softnerf.data.capture import load_capture_truth
-
     truth = load_capture_truth(capture)
     assert sorted(p.name for p in (capture / "videos").iterdir()) == ["c000.mp4", "c001.mp4", "c002.mp4"]
     table = read_cables_csv(capture / "cables.csv")
@@ -371,8 +370,6 @@ def test_capture_layout(capture: Path) -> None:
 
 
 def test_import_registers_every_frame_with_accurate_poses(capture: Path, imported: Path) -> None:
-    from softnerf.data.capture import load_capture_truth, pose_errors
-
     ds = load_dataset(imported)
     truth = load_capture_truth(capture)
     assert len(ds.frames) == ACTUATIONS * KEPT
@@ -384,8 +381,6 @@ def test_import_registers_every_frame_with_accurate_poses(capture: Path, importe
 
 
 def test_import_masks_match_the_truth(capture: Path, imported: Path) -> None:
-    from softnerf.data.capture import load_capture_truth
-
     ds = load_dataset(imported)
     truth = load_capture_truth(capture)
     ious, blurred = [], 0
@@ -399,8 +394,6 @@ def test_import_masks_match_the_truth(capture: Path, imported: Path) -> None:
 
 
 def test_import_dataset_format_and_world_frame(capture: Path, imported: Path) -> None:
-    from softnerf.data.capture import load_capture_truth, pose_errors, umeyama
-
     ds = load_dataset(imported)
     meta = json.loads((imported / "transforms.json").read_text())
     for key in ("cable_names", "cable_length_range", "scene_box", "fl_x", "w", "h"):
@@ -436,7 +429,6 @@ def _photo_folders(ds, root: Path) -> Path:
 def _errors_by_file(ds, truth) -> tuple[np.ndarray, np.ndarray, float]:
     """Rotation errors (deg), position errors (m) and scale (m per dataset unit) after a similarity
     alignment, for a dataset made from photo folders named by video frame."""
-    from softnerf.data.capture import umeyama
 
     est, true = [], []
     for c in ds.configs():
@@ -455,9 +447,6 @@ def _errors_by_file(ds, truth) -> tuple[np.ndarray, np.ndarray, float]:
 def test_reimport_photos_with_colmap_model_and_metric_scale(
     capture: Path, imported: Path, tmp_path: Path
 ) -> None:
-    from softnerf.data.capture import load_capture_truth
-    from softnerf.data.real.importer import import_capture
-
     truth = load_capture_truth(capture)
     first = load_dataset(imported)
     photos = _photo_folders(first, tmp_path / "photos")
@@ -479,9 +468,6 @@ def test_reimport_photos_with_colmap_model_and_metric_scale(
 
 
 def test_import_nerfstudio_transforms(capture: Path, imported: Path, tmp_path: Path) -> None:
-    from softnerf.data.capture import load_capture_truth
-    from softnerf.data.real.importer import import_capture
-
     truth = load_capture_truth(capture)
     first = load_dataset(imported)
     root = tmp_path / "ns"
@@ -519,9 +505,6 @@ def _no_leftovers(parent: Path, name: str) -> None:
 
 @needs_real
 def test_unreadable_video(tmp_path: Path) -> None:
-    from softnerf.data.real.importer import import_capture
-    from softnerf.data.real.video import VideoError
-
     videos = tmp_path / "videos"
     videos.mkdir()
     (videos / "c000.mp4").write_bytes(b"this is not a video" * 100)
@@ -533,8 +516,6 @@ def test_unreadable_video(tmp_path: Path) -> None:
 
 @needs_real
 def test_cli_reports_bad_csv(capture: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from softnerf.cli import main
-
     cables = _write(tmp_path / "cables.csv", "name,cable0,cable1,cable2,cable3\nc000,0.2,0.2,0.2,0.2\n")
     with pytest.raises(SystemExit) as info:
         main(["import-video", "--videos", str(capture / "videos"), "--cables", str(cables), "--out",

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from softnerf.robot import RobotShape, TrunkSpec, simulate_shape, simulate_shapes
+from softnerf.robot import RobotShape, TrunkSpec, simulate_shape, simulate_shapes, workspace_box
 from softnerf.robot.chain import Chain
 from softnerf.robot.rod import build_rod
 from softnerf.robot.torch_reference import gravity_and_lengths
@@ -235,9 +235,9 @@ def test_rest_lengths_and_range(trunk: TrunkSpec) -> None:
 
 
 def test_workspace_box_contains_random_settings(trunk: TrunkSpec) -> None:
-    box = trunk.workspace_box()
+    box = workspace_box(trunk)
     assert box.shape == (2, 3) and np.all(box[1] > box[0])
-    np.testing.assert_array_equal(trunk.damaged(2).workspace_box(), box)
+    np.testing.assert_array_equal(workspace_box(trunk.damaged(2)), box)
     lo, hi = trunk.cable_length_range.T
     cmds = lo + np.random.default_rng(1).random((10, 4)) * (hi - lo)
     for shape in simulate_shapes(trunk, cmds, workers=2):

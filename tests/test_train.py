@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from softnerf.config import tiny
+from softnerf.config import Config, tiny
 from softnerf.data import load_dataset, simulate_dataset
 from softnerf.model import SelfModel
 from softnerf.train.trainer import Trainer, train_run
@@ -123,3 +123,48 @@ def test_silhouette_bce_gradients_act_where_they_must():
     assert mse == pytest.approx(float(((pixel.detach() - mask) ** 2).mean()))
     with pytest.raises(ValueError, match="mask_loss"):
         silhouette_loss(pixel, mask, "l1")
+
+
+def test_cli_exposes_the_config_tree_and_a_saved_config_reproduces_the_run(tiny_data, tmp_path, capsys):
+    from softnerf.cli import main
+    from softnerf.train.commands import parse
+
+    main(["train", "--data", str(tiny_data), "--out", str(tmp_path / "a"), "--preset", "tiny",
+          "--train.iters", "3", "--train.w-mask", "0.2", "--field.hash-grid.n-levels", "3",
+          "--train.no-error-guide", "--no-progress"])  # fmt: skip
+    saved = Config.load(tmp_path / "a" / "config.json")
+    assert saved.train.w_mask == 0.2 and saved.field.hash_grid.n_levels == 3 and saved.preset == "tiny"
+    assert not saved.train.error_guide and saved.train.iters == 3
+    want = tiny()
+    want.train.iters, want.train.w_mask, want.train.error_guide = 3, 0.2, False
+    want.field.hash_grid.n_levels = 3
+    assert saved.to_dict() == want.to_dict()  # nothing else changed
+    # --config starts from the saved file: the same config exactly, and options still apply on top
+    again = parse(
+        [
+            "--data",
+            str(tiny_data),
+            "--out",
+            str(tmp_path / "b"),
+            "--config",
+            str(tmp_path / "a" / "config.json"),
+        ]
+    )
+    assert again.config.to_dict() == saved.to_dict()
+    more = parse(
+        ["--data", "d", "--out", "o", "--config", str(tmp_path / "a" / "config.json"), "--train.lr", "0.5"]
+    )
+    assert more.config.train.lr == 0.5 and more.config.field.hash_grid.n_levels == 3
+    with pytest.raises(SystemExit):
+        parse(["--help"])
+    text = capsys.readouterr().out
+    options = ["--train.w-mask", "--field.hash-grid.n-levels", "--render.n-importance", "--trbst.mask-loss"]
+    for option in [*options, "--config", "--preset", "--method"]:
+        assert option in text
+    # a value out of range: a usage error naming the field (exit 2), nothing written
+    with pytest.raises(SystemExit) as exit_info:
+        main(["train", "--data", str(tiny_data), "--out", str(tmp_path / "c"), "--preset", "tiny",
+              "--train.iters", "0"])  # fmt: skip
+    assert exit_info.value.code == 2
+    assert "train.iters: expected an integer >= 1, got 0" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()

@@ -9,7 +9,7 @@ from softnerf.data.dataset import (
     Frame,
     load_dataset,
 )
-from softnerf.data.simulate import PRESETS, simulate_dataset
+from softnerf.data.simulate import PRESETS, SimulateConfig, simulate_dataset
 
 __all__ = [
     "Camera",
@@ -20,6 +20,7 @@ __all__ = [
     "DatasetWriter",
     "Frame",
     "PRESETS",
+    "SimulateConfig",
     "camera_rig",
     "load_dataset",
     "look_at",

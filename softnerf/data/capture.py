@@ -34,10 +34,16 @@ from typing import Any
 
 import numpy as np
 import trimesh
+from PIL import Image
+from tqdm import tqdm
 
 from softnerf.data.cameras import Camera, look_at
-from softnerf.data.dataset import encode_mask, write_png
+from softnerf.data.dataset import Dataset, check_target, encode_mask, move_into_place, read_json, write_png
+from softnerf.data.optional import optional_import
 from softnerf.data.raycast import RayCaster, Surface, robot_surface, value_noise
+from softnerf.data.simulate import sample_cable_lengths
+from softnerf.robot import TrunkSpec, simulate_shapes, workspace_box
+from softnerf.utils import json_ready
 
 
 @dataclass(frozen=True)
@@ -273,12 +279,9 @@ def motion_blur(rgb: np.ndarray, length: float, angle: float) -> np.ndarray:
 # ---------------------------------------------------------------- writing
 def write_video(path: Path, frames: list[np.ndarray], fps: float, crf: int) -> None:
     """Encode RGB frames as H.264 mp4 (yuv420p, as phones record) with imageio-ffmpeg."""
-    try:
-        import imageio_ffmpeg
-    except ImportError as exc:
-        raise ImportError(
-            "writing videos needs imageio-ffmpeg (pip install 'softnerf[real]'), or pass photos=True"
-        ) from exc
+    imageio_ffmpeg = optional_import(
+        "imageio_ffmpeg", "writing videos", install="pip install 'softnerf[real]' (or pass photos=True)"
+    )
     h, w = frames[0].shape[:2]
     writer = imageio_ffmpeg.write_frames(
         str(path), (w, h), fps=fps, quality=None, macro_block_size=2, pix_fmt_out="yuv420p",
@@ -315,7 +318,7 @@ def simulate_capture(
     out: str | os.PathLike[str],
     settings: CaptureSettings = CaptureSettings(),
     cable_lengths: np.ndarray | None = None,
-    spec: Any = None,
+    spec: TrunkSpec | None = None,
     overwrite: bool = False,
     progress: bool = False,
 ) -> Path:
@@ -333,19 +336,9 @@ def simulate_capture(
     Returns:
         the folder.
     """
-    from tqdm import tqdm
-
-    from softnerf.data.simulate import sample_cable_lengths
-    from softnerf.robot import TrunkSpec, simulate_shapes
-
     _check_settings(settings)
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out}: already exists (pass overwrite=True to replace it)")
-    if out.exists() and not (out / "truth" / "capture.json").is_file():
-        raise FileExistsError(
-            f"{out}: exists and is not a capture folder (no truth/capture.json); not replacing it"
-        )
+    check_target(out, overwrite, marker="truth/capture.json", kind="capture folder")
     spec = TrunkSpec() if spec is None else spec
     length_range = np.asarray(spec.cable_length_range, dtype=np.float64)
     if cable_lengths is None:
@@ -355,7 +348,7 @@ def simulate_capture(
         if lengths.ndim != 2 or lengths.shape[1] != spec.n_cables:
             raise ValueError(f"cable_lengths: expected shape (A, {spec.n_cables}), got {lengths.shape}")
     names = [f"c{a:03d}" for a in range(len(lengths))]
-    box = np.asarray(spec.workspace_box(), dtype=np.float64)
+    box = np.asarray(workspace_box(spec), dtype=np.float64)
     shapes = simulate_shapes(spec, lengths)
     room = capture_room(box, settings)
     rng = np.random.default_rng([settings.seed, 7])
@@ -413,14 +406,10 @@ def simulate_capture(
             "settings": asdict(settings),
             "videos": videos,
         }  # fmt: skip
-        (tmp / "truth" / "capture.json").write_text(json.dumps(truth, indent=1))
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
-            os.replace(out, old / "data")
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
+        (tmp / "truth" / "capture.json").write_text(
+            json.dumps(json_ready(truth, nonfinite="raise"), indent=1)
+        )
+        move_into_place(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -445,8 +434,6 @@ class CaptureTruth:
                       width=intr["width"], height=intr["height"], k1=intr.get("k1", 0.0))  # fmt: skip
 
     def mask(self, name: str, frame: int) -> np.ndarray:
-        from PIL import Image
-
         with Image.open(self.root / "truth" / "masks" / name / f"{frame:06d}.png") as im:
             return np.asarray(im.convert("L")) > 127
 
@@ -463,7 +450,7 @@ def load_capture_truth(root: str | os.PathLike[str]) -> CaptureTruth:
     path = root / "truth" / "capture.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: not found (is {root} a simulated capture?)")
-    return CaptureTruth(root, json.loads(path.read_text()))
+    return CaptureTruth(root, read_json(path, ValueError))
 
 
 # ---------------------------------------------------------------- checking an import against the truth
@@ -500,7 +487,7 @@ class PoseErrors:
     frames: list[tuple[str, int]]
 
 
-def pose_errors(dataset: Any, truth: CaptureTruth) -> PoseErrors:
+def pose_errors(dataset: Dataset, truth: CaptureTruth) -> PoseErrors:
     """Compare every frame of an imported dataset (`softnerf.data.load_dataset`) with the true camera of
     the video frame it came from (the dataset's `configs` records name and frame numbers)."""
     est, true, frames = [], [], []

@@ -22,7 +22,6 @@ whatever else the producer knows), and `frames`, each with `file_path`, `mask_pa
 from __future__ import annotations
 
 import json
-import math
 import os
 import shutil
 import tempfile
@@ -34,11 +33,12 @@ import numpy as np
 from PIL import Image
 
 from softnerf.data.cameras import Camera, CameraError
+from softnerf.utils import atomic_write_text, json_ready
 
 FORMAT_VERSION = 1
 SPLITS: tuple[str, ...] = ("train", "val", "test")
 DEPTH_UNIT_SCALE = 1e-4  # metres per unit of the 16-bit depth PNGs (0.1 mm, up to 6.5 m)
-_INTRINSIC_KEYS = ("camera_model", "fl_x", "fl_y", "cx", "cy", "w", "h", "k1", "k2", "p1", "p2")
+INTRINSIC_KEYS = ("camera_model", "fl_x", "fl_y", "cx", "cy", "w", "h", "k1", "k2", "p1", "p2")
 
 
 class DatasetError(ValueError):
@@ -220,17 +220,14 @@ def load_dataset(root: str | os.PathLike[str], check_images: bool = True) -> Dat
     tf_path = root / "transforms.json"
     if not tf_path.is_file():
         raise DatasetNotFoundError(f"{tf_path}: transforms.json not found (is {root} a dataset folder?)")
-    try:
-        meta = json.loads(tf_path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DatasetError(f"{tf_path}: not valid JSON ({exc})") from None
+    meta = read_json(tf_path)
     if not isinstance(meta, dict):
         raise DatasetError(f"{tf_path}: top level must be a JSON object")
     raw_frames = meta.pop("frames", None)
     if not isinstance(raw_frames, list) or not raw_frames:
         raise DatasetError(f"{tf_path}: frames: missing or empty")
 
-    defaults = {k: meta[k] for k in _INTRINSIC_KEYS if k in meta}
+    defaults = {k: meta[k] for k in INTRINSIC_KEYS if k in meta}
     frames: list[Frame] = []
     n_cables: int | None = None
     lengths_of_config: dict[int, np.ndarray] = {}
@@ -312,13 +309,8 @@ def load_dataset(root: str | os.PathLike[str], check_images: bool = True) -> Dat
             f"{tf_path}: scene_box: max corner must exceed min corner, got {scene_box.tolist()}"
         )
 
-    robot = None
     robot_path = root / "robot.json"
-    if robot_path.is_file():
-        try:
-            robot = json.loads(robot_path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise DatasetError(f"{robot_path}: not valid JSON ({exc})") from None
+    robot = read_json(robot_path) if robot_path.is_file() else None
     return Dataset(root, frames, cable_names, length_range, scene_box, robot, meta)
 
 
@@ -339,22 +331,6 @@ def encode_depth(depth: np.ndarray, scale: float = DEPTH_UNIT_SCALE) -> np.ndarr
     return np.clip(units, 0, np.iinfo(np.uint16).max).astype(np.uint16)
 
 
-def _json_ready(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _json_ready(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_ready(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _json_ready(value.tolist())
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        raise ValueError(f"cannot write a non-finite number ({value}) to JSON")
-    if isinstance(value, Path):
-        return str(value)
-    return value
-
-
 def _dumps(value: Any, indent: int = 0) -> str:
     """JSON with objects spread over lines but every list of numbers, and every element of a list of
     objects (e.g. a frame), on one line: readable and a fraction of `indent=2`'s size."""
@@ -368,18 +344,17 @@ def _dumps(value: Any, indent: int = 0) -> str:
     return json.dumps(value, allow_nan=False)
 
 
-def write_json(path: Path, data: Any) -> None:
-    """Write JSON atomically (temp file in the same folder, then os.replace)."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+def write_compact_json(path: Path, data: Any) -> None:
+    """Write `data` atomically as strict JSON in the compact layout of `_dumps` (non-finite numbers raise)."""
+    atomic_write_text(Path(path), _dumps(json_ready(data, nonfinite="raise")) + "\n")
+
+
+def read_json(path: Path, error: type[ValueError] = DatasetError) -> Any:
+    """The parsed contents of a JSON file; `error`, naming the file, when it cannot be read or parsed."""
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(_dumps(_json_ready(data)))
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+        return json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise error(f"{path}: not valid JSON ({exc})") from None
 
 
 class DatasetWriter:
@@ -513,7 +488,7 @@ class DatasetWriter:
         return rel
 
     def write_robot(self, robot: dict[str, Any]) -> None:
-        write_json(self._root() / "robot.json", robot)
+        write_compact_json(self._root() / "robot.json", robot)
 
     def path(self, rel: str) -> Path:
         """Absolute path inside the temporary folder, for extra files (e.g. preview.png)."""
@@ -552,16 +527,10 @@ class DatasetWriter:
         if not self.frames:
             self.abort()
             raise ValueError("frames: the dataset has no frames")
-        write_json(root / "transforms.json", self.transforms())
+        write_compact_json(root / "transforms.json", self.transforms())
         check_target(self.out, self.overwrite)
-        old = None
-        if self.out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.", suffix=".old", dir=self.out.parent))
-            os.replace(self.out, old / "data")
-        os.replace(root, self.out)
+        move_into_place(root, self.out)
         self.tmp = None
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
         return self.out
 
     def abort(self) -> None:
@@ -570,15 +539,27 @@ class DatasetWriter:
             self.tmp = None
 
 
-def check_target(out: Path, overwrite: bool) -> None:
-    """Refuse an existing `out` unless overwrite (and never overwrite a file with a folder)."""
+def check_target(
+    out: Path, overwrite: bool, marker: str = "transforms.json", kind: str = "dataset folder"
+) -> None:
+    """Refuse an existing `out` unless overwrite, and even then anything but an empty folder or a folder
+    holding `marker` (a `kind`): an arbitrary folder, or a file, is never replaced."""
     out = Path(out)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out}: already exists (pass overwrite=True / --overwrite to replace it)")
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"{out}: exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not (out / "transforms.json").is_file():
-        # Only a dataset (or an empty folder) is ever replaced, never an arbitrary folder.
-        raise FileExistsError(
-            f"{out}: exists and is not a dataset folder (no transforms.json); not replacing it"
-        )
+    if out.is_dir() and any(out.iterdir()) and not (out / marker).is_file():
+        raise FileExistsError(f"{out}: exists and is not a {kind} (no {marker}); not replacing it")
+
+
+def move_into_place(tmp: Path, out: Path) -> None:
+    """Rename the finished folder `tmp` to `out`; an existing `out` is moved aside first, then removed."""
+    out = Path(out)
+    old = None
+    if out.exists():
+        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
+        os.replace(out, old / "data")
+    os.replace(tmp, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)

@@ -1,27 +1,35 @@
 """Simulated datasets: cable lengths -> trunk shapes (softnerf.robot) -> multi-view renders on disk.
 
-The paper's simulation (Sec. III-A): 123 driving signals x 65 views at 1300 x 1300, 21 signals held out
-for testing, masks from the distinct greys of robot and background. Cable lengths are drawn
-quasi-randomly (scrambled Halton) over the whole cable-length range; everything is deterministic
-for a seed.
+Follows the paper's simulation (Sec. III-A): quasi-random driving signals, a ring of views per signal,
+some signals held out for testing, masks from the distinct greys of robot and background. Cable
+lengths are drawn quasi-randomly (scrambled Halton) over the whole cable-length range; everything is
+deterministic for a seed. `SimulateConfig` is the one description of a run, for `simulate_dataset` and
+for `softnerf simulate`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+import trimesh
 from PIL import Image, ImageDraw
 from scipy.stats import qmc
+from tqdm import tqdm
 
 from softnerf.data.cameras import Camera, camera_rig, rig_radius_for_box
 from softnerf.data.dataset import DatasetWriter, check_target, encode_depth, encode_mask, view_name, write_png
 from softnerf.data.raycast import RayCaster, make_backdrop, robot_surface
+from softnerf.robot import TrunkSpec, simulate_shapes, workspace_box
+
+Preset = Literal["paper", "fast", "tiny"]
+"""The project's preset names (as softnerf.config's): the paper's scale, a 2-core CPU, tests."""
 
 
 @dataclass(frozen=True)
@@ -43,9 +51,77 @@ class SimulatePreset:
 
 PRESETS: dict[str, SimulatePreset] = {
     "paper": SimulatePreset(configs=123, views=65, resolution=1300, test_configs=21),
-    "default": SimulatePreset(configs=123, views=65, resolution=200, test_configs=21),
+    "fast": SimulatePreset(configs=123, views=65, resolution=200, test_configs=21),
     "tiny": SimulatePreset(configs=6, views=8, resolution=64, test_configs=2),
 }
+
+
+@dataclass(frozen=True)
+class SimulateConfig:
+    """A simulated dataset: where it goes, its sizes (a preset, each size overridable) and its scene.
+
+    Checked on construction; an error names the field.
+    """
+
+    out: Path
+    """the dataset folder to create."""
+    preset: Preset = "fast"
+    """dataset size: paper (123 x 65 views, 1300 px, 21 test), fast (same, 200 px), tiny (6 x 8, 64 px)."""
+    configs: int | None = None
+    """number of configurations (cable-length sets), overriding the preset."""
+    views: int | None = None
+    """images per configuration, overriding the preset."""
+    resolution: int | None = None
+    """image width = height in pixels, overriding the preset."""
+    test_configs: int | None = None
+    """configurations held out for testing, overriding the preset."""
+    seed: int = 0
+    """seed of the cable lengths and of the choice of test configurations."""
+    damage: int = 0
+    """remove the trunk's last DAMAGE discs (same cameras, scene box and commands; see `damage_offset`)."""
+    backdrop: bool = False
+    """render a textured room around the robot (for COLMAP); masks still hold the robot only."""
+    overwrite: bool = False
+    """replace an existing dataset at OUT."""
+    workers: int | None = None
+    """processes for mechanics and rendering (default: up to 2)."""
+    depth: bool = False
+    """also write 16-bit depth PNGs (depth/, nerfstudio's depth format)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "out", Path(self.out))
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset: unknown preset {self.preset!r}; expected one of {', '.join(PRESETS)}")
+        sizes = self.sizes()
+        if sizes.configs < 1:
+            raise ValueError(f"configs: must be >= 1, got {sizes.configs}")
+        if sizes.views < 1:
+            raise ValueError(f"views: must be >= 1, got {sizes.views}")
+        if sizes.resolution < 8:
+            raise ValueError(f"resolution: must be >= 8 pixels, got {sizes.resolution}")
+        if not 0 <= sizes.test_configs < sizes.configs:
+            raise ValueError(
+                f"test_configs: must be in [0, configs - 1] = [0, {sizes.configs - 1}], "
+                f"got {sizes.test_configs}"
+            )
+        if self.damage < 0:
+            raise ValueError(f"damage: the number of removed discs must be >= 0, got {self.damage}")
+
+    def sizes(self) -> SimulatePreset:
+        """The preset's sizes with the overrides applied. Fewer configurations than the preset's keep
+        its share of test configurations unless `test_configs` is given."""
+        base = PRESETS[self.preset]
+        configs = base.configs if self.configs is None else self.configs
+        test = base.test_configs if self.test_configs is None else self.test_configs
+        if self.configs is not None and self.test_configs is None:
+            test = min(test, max(0, round(configs * base.test_configs / base.configs)), configs - 1)
+        return SimulatePreset(
+            configs=configs,
+            views=base.views if self.views is None else self.views,
+            resolution=base.resolution if self.resolution is None else self.resolution,
+            test_configs=test,
+        )
+
 
 RIG_DISTANCE_FACTOR = 2.5
 """Camera distance / radius of the scene box's bounding sphere. Farther cameras give the box (and the
@@ -87,8 +163,6 @@ class _RenderJob:
 
 def _render_config(job: _RenderJob) -> list[int]:
     """Render and write every view of one configuration; returns the robot's pixel count per view."""
-    import trimesh
-
     mesh = trimesh.Trimesh(job.vertices, job.faces, process=False)
     surfaces = [robot_surface(mesh)]
     if job.backdrop is not None:
@@ -128,75 +202,35 @@ def contact_sheet(
     return np.asarray(sheet)
 
 
-def _check_sizes(configs: int, views: int, resolution: int, test_configs: int, damage: int) -> None:
-    if configs < 1:
-        raise ValueError(f"configs: must be >= 1, got {configs}")
-    if views < 1:
-        raise ValueError(f"views: must be >= 1, got {views}")
-    if resolution < 8:
-        raise ValueError(f"resolution: must be >= 8 pixels, got {resolution}")
-    if not 0 <= test_configs < configs:
-        raise ValueError(
-            f"test_configs: must be in [0, configs - 1] = [0, {configs - 1}], got {test_configs}"
-        )
-    if damage < 0:
-        raise ValueError(f"damage: the number of removed discs must be >= 0, got {damage}")
-
-
 def simulate_dataset(
-    out: str | os.PathLike[str],
-    preset: str = "default",
-    configs: int | None = None,
-    views: int | None = None,
-    resolution: int | None = None,
-    test_configs: int | None = None,
-    seed: int = 0,
-    damage: int = 0,
-    backdrop: bool = False,
-    overwrite: bool = False,
-    workers: int | None = None,
+    config: SimulateConfig | str | os.PathLike[str],
+    *,
     progress: bool = True,
-    depth: bool = False,
-    spec: Any = None,
+    spec: TrunkSpec | None = None,
+    **fields: Any,
 ) -> Path:
     """Simulate the trunk under quasi-random cable lengths and write a multi-view dataset.
 
     Args:
-        out: the dataset folder to create.
-        preset: "paper" (123 configurations x 65 views, 1300 px, 21 test), "default" (the same counts at
-            200 px) or "tiny" (6 x 8 at 64 px, 2 test).
-        configs, views, resolution, test_configs: override the preset's sizes.
-        seed: seeds the cable lengths and the choice of test configurations.
-        damage: remove the last `damage` discs of the trunk (same cameras and scene box). The frames'
-            `cable_lengths` stay the intact trunk's commands (the same numbers as the undamaged
-            dataset of the same seed); the damaged trunk is driven with them less `damage_offset`
-            (recorded per configuration as `physical_cable_lengths`).
-        backdrop: render a textured room around the robot (for structure-from-motion); masks still
-            hold the robot only.
-        overwrite: replace an existing dataset at `out`.
-        workers: processes for mechanics and rendering (default: up to 2).
+        config: the run (`SimulateConfig`), or its `out` folder with the other fields as keywords:
+            `simulate_dataset(out, preset="tiny", seed=3)`.
         progress: show progress bars.
-        depth: also write 16-bit depth PNGs.
         spec: the intact robot's spec (default `TrunkSpec()`).
+        **fields: `SimulateConfig` fields (with a config: replace those fields).
 
     Returns:
         the dataset folder.
     """
-    from softnerf.robot import TrunkSpec, simulate_shapes
-
-    if preset not in PRESETS:
-        raise ValueError(f"preset: unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
-    base = PRESETS[preset]
-    n_configs = base.configs if configs is None else configs
-    n_views = base.views if views is None else views
-    res = base.resolution if resolution is None else resolution
-    n_test = base.test_configs if test_configs is None else test_configs
-    if configs is not None and test_configs is None:
-        n_test = min(n_test, max(0, round(n_configs * base.test_configs / base.configs)), n_configs - 1)
-    _check_sizes(n_configs, n_views, res, n_test, damage)
-    out = Path(out)
-    check_target(out, overwrite)
-    workers = min(2, os.cpu_count() or 1) if workers is None else max(1, workers)
+    if isinstance(config, SimulateConfig):
+        cfg = dataclasses.replace(config, **fields) if fields else config
+    else:
+        cfg = SimulateConfig(out=Path(config), **fields)
+    sizes = cfg.sizes()
+    n_configs, n_views, res, n_test = sizes.configs, sizes.views, sizes.resolution, sizes.test_configs
+    damage, depth, backdrop = cfg.damage, cfg.depth, cfg.backdrop
+    out = cfg.out
+    check_target(out, cfg.overwrite)
+    workers = min(2, os.cpu_count() or 1) if cfg.workers is None else max(1, cfg.workers)
 
     intact = TrunkSpec() if spec is None else spec
     spec = intact.damaged(damage) if damage else intact
@@ -204,20 +238,20 @@ def simulate_dataset(
     # its physical cable lengths are the commands less the lost rest length (see `damage_offset`).
     length_range = np.asarray(intact.cable_length_range, dtype=np.float64)
     offset = damage_offset(intact, spec)
-    scene_box = np.asarray(spec.workspace_box(), dtype=np.float64)
-    lengths = sample_cable_lengths(length_range, n_configs, seed)
-    test_ids = set(choose_test_configs(n_configs, n_test, seed).tolist())
+    scene_box = np.asarray(workspace_box(spec), dtype=np.float64)
+    lengths = sample_cable_lengths(length_range, n_configs, cfg.seed)
+    test_ids = set(choose_test_configs(n_configs, n_test, cfg.seed).tolist())
     cameras, radius = dataset_cameras(scene_box, n_views, res)
     names = [[view_name(c, v, n_views) for v in range(n_views)] for c in range(n_configs)]
 
     shapes = simulate_shapes(spec, lengths - offset, workers=workers, progress=progress)
     settings = {
-        "preset": preset,
+        "preset": cfg.preset,
         "configs": n_configs,
         "views": n_views,
         "resolution": res,
         "test_configs": n_test,
-        "seed": seed,
+        "seed": cfg.seed,
         "damage": damage,
         "backdrop": backdrop,
         "depth": depth,
@@ -230,7 +264,7 @@ def simulate_dataset(
         cable_names=list(spec.cable_names),
         cable_length_range=length_range,
         scene_box=scene_box,
-        overwrite=overwrite,
+        overwrite=cfg.overwrite,
         meta={"source": "simulation", "simulation": settings},
     )
     with writer:
@@ -262,7 +296,7 @@ def simulate_dataset(
                 achieved_cable_lengths=np.asarray(shape.cable_lengths).tolist(),
                 tensions=np.asarray(shape.tensions).tolist(),
                 centerline=np.asarray(shape.centerline).tolist(),
-                converged=bool(getattr(shape, "converged", True)),
+                converged=bool(shape.converged),
                 robot_pixels=counts[c],
             )
             for v, camera in enumerate(cameras):
@@ -276,12 +310,12 @@ def simulate_dataset(
                     mask=f"masks/{names[c][v]}.png",
                     depth=f"depth/{names[c][v]}.png" if depth else None,
                 )
-        writer.write_robot(_robot_record(spec, damage))
+        writer.write_robot(spec.to_dict())
         _write_preview(writer, names, sorted(test_ids))
     return out
 
 
-def damage_offset(intact: Any, damaged: Any) -> np.ndarray:
+def damage_offset(intact: TrunkSpec, damaged: TrunkSpec) -> np.ndarray:
     """(C,) metres to subtract from an intact-trunk command to drive a damaged trunk the same way.
 
     The cables of a damaged trunk end at its new tip, so they are shorter at rest; the winches still
@@ -293,15 +327,7 @@ def damage_offset(intact: Any, damaged: Any) -> np.ndarray:
     return a[:, 0] - b[:, 0]
 
 
-def _robot_record(spec: Any, damage: int) -> dict[str, Any]:
-    """robot.json: exactly `spec.to_dict()` (geometry, material, cables, mechanics settings), so that
-    `TrunkSpec.from_dict` reads it back; the damage is in it as `removed_discs`."""
-    return dict(spec.to_dict())
-
-
 def _run_jobs(jobs: list[_RenderJob], workers: int, progress: bool) -> list[list[int]]:
-    from tqdm import tqdm
-
     bar = tqdm(total=len(jobs), desc="render", unit="config", disable=not progress)
     results: list[list[int]] = []
     try:

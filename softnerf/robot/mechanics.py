@@ -44,6 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike
+from tqdm import tqdm
 
 from softnerf.robot.chain import BASE_FRAME, MAX_JOINT_ANGLE, Chain, exp_so3
 from softnerf.robot.rod import RodModel, build_rod
@@ -380,12 +381,17 @@ def simulate_shape(
         return _shape_from_solution(spec, _solve(spec, commanded, q0), commanded)
 
 
-def _simulate_chunk(spec: TrunkSpec, lengths: np.ndarray, warm_start: bool) -> list[RobotShape]:
+def _simulate_chunk(
+    spec: TrunkSpec, lengths: np.ndarray, warm_start: bool, bar: tqdm | None = None
+) -> list[RobotShape]:
+    """Shapes of consecutive settings, each warm-started from the previous one if `warm_start`."""
     out: list[RobotShape] = []
     prev: RobotShape | None = None
     for row in lengths:
         prev = simulate_shape(spec, row, warm_start=prev if warm_start else None)
         out.append(prev)
+        if bar is not None:
+            bar.update(1)
     return out
 
 
@@ -419,21 +425,10 @@ def simulate_shapes(
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     workers = min(workers, max(B, 1))
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=B, desc="mechanics", unit="config")
+    bar = tqdm(total=B, desc="mechanics", unit="config") if progress else None
     try:
         if workers == 1:
-            out: list[RobotShape] = []
-            prev: RobotShape | None = None
-            for row in arr:
-                prev = simulate_shape(spec, row, warm_start=prev if warm_start else None)
-                out.append(prev)
-                if bar is not None:
-                    bar.update(1)
-            return out
+            return _simulate_chunk(spec, arr, warm_start, bar)
         # contiguous chunks (for warm starts), small enough to show progress
         n_chunks = min(B, workers * 4)
         chunks = np.array_split(arr, n_chunks)

@@ -11,16 +11,16 @@ the (d1, d2) plane, so cable0 is at +Y, cable1 at +Z (top), cable2 at -Y, cable3
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from softnerf.utils import write_json
 
 _DEFAULT_NECKS = tuple(round(0.024 + 0.0175 * i, 6) for i in range(10))
 _DEFAULT_NECK_RADII = (0.0025,) * 4 + (0.002,) * 6
@@ -60,16 +60,16 @@ class TrunkSpec:
         neck_radii: core radius at each neck centre.
         neck_half_width: half the axial width of a V-shaped neck; the radius rises linearly from the
             neck radius at the centre to the outer taper at +-neck_half_width.
-        youngs_modulus: E of the silicone. SofaGym's 450 kPa makes this rod model (which resolves
-            the 2 mm neck cores) hang almost vertically; 14 MPa gives a free tip sag of ~10 % of
-            the length (19.8 mm), which is what a visible, not dominant, sag asks for.
+        youngs_modulus: E of the silicone: stiffer than SofaGym's 450 kPa, under which this rod model
+            (which resolves the 2 mm neck cores) hangs almost vertically; chosen for a visible, not
+            dominant, gravity sag.
         poisson_ratio: nu (shear modulus G = E / (2 (1 + nu))).
         density: mass density.
         cable_angles_deg: angular position of each cable around the axis, in the (d1, d2) plane.
         cable_radius_base: distance of the cables from the axis at the base face.
         cable_radius_tip: distance of the cables from the axis at `intact_length` (linear in between).
-        max_contraction: cable length range below the rest length (m); 12 mm bends the trunk by
-            102-105 degrees with one cable.
+        max_contraction: cable length range below the rest length (m); enough for one cable to bend
+            the trunk by about 100 degrees.
         max_extension: cable length range above the rest length (m); a cable longer than the trunk
             needs is slack. Bending by theta lengthens the opposite cable by about r theta, so this
             must be about max_contraction for a single cable to bend the trunk freely.
@@ -261,16 +261,6 @@ class TrunkSpec:
         rest = self.rest_cable_lengths()
         return np.stack([rest - self.max_contraction, rest + self.max_extension], axis=1)
 
-    def workspace_box(self, margin: float = 0.01) -> np.ndarray:
-        """A conservative axis-aligned box (2, 3) (m) holding the trunk for every cable setting in range.
-
-        Found by simulating the extreme settings (each cable and each adjacent pair swept to its
-        maximum contraction, opposite pairs, all slack) of the *intact* trunk, so damaged datasets share
-        the box; `margin` is added on every side and the box is clipped to the reach of the free
-        length. Cached per spec.
-        """
-        return _workspace_box_cached(self.intact(), float(margin)).copy()
-
     # ----- serialisation ------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready dictionary (tuples become lists)."""
@@ -300,19 +290,9 @@ class TrunkSpec:
             raise ValueError(f"{source}: {exc}") from exc
 
     def save(self, path: str | os.PathLike[str]) -> Path:
-        """Write `robot.json` atomically (a temporary file in the same folder, then os.replace)."""
+        """Write `robot.json` atomically (indented JSON; a crash leaves the old file or the new one)."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w") as fh:
-                json.dump(self.to_dict(), fh, indent=2)
-                fh.write("\n")
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        write_json(path, self.to_dict(), nonfinite="raise")
         return path
 
     @classmethod
@@ -371,32 +351,3 @@ def _check_positive(obj: Any, names: tuple[str, ...]) -> None:
         v = getattr(obj, name)
         if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
             raise ValueError(f"{type(obj).__name__}.{name} must be a positive number, got {v!r}")
-
-
-@functools.lru_cache(maxsize=16)
-def _workspace_box_cached(spec: TrunkSpec, margin: float) -> np.ndarray:
-    from softnerf.robot.mechanics import simulate_shapes
-
-    rng = spec.cable_length_range
-    lo, hi = rng[:, 0], rng[:, 1]
-    n = spec.n_cables
-    settings: list[np.ndarray] = [hi.copy()]
-    for frac in (0.5, 0.75, 1.0):
-        for i in range(n):
-            c = hi.copy()
-            c[i] = hi[i] - frac * (hi[i] - lo[i])
-            settings.append(c)
-            c2 = c.copy()
-            j = (i + 1) % n
-            c2[j] = hi[j] - frac * (hi[j] - lo[j])
-            settings.append(c2)
-    settings.append(lo.copy())
-    shapes = simulate_shapes(spec, np.stack(settings), workers=1)
-    pts = np.concatenate([s.surface_points() for s in shapes])
-    box = np.stack([pts.min(0) - margin, pts.max(0) + margin])
-    # the free length cannot reach beyond a ball around the clamp end
-    reach = spec.length - spec.clamp_length + spec.radius_base + margin
-    c0 = np.array([spec.clamp_length, 0.0, 0.0])
-    analytic = np.stack([c0 - reach, c0 + reach])
-    analytic[0, 0] = min(analytic[0, 0], -margin)
-    return np.stack([np.maximum(box[0], analytic[0]), np.minimum(box[1], analytic[1])])

@@ -1,7 +1,7 @@
 """An independent torch (autograd) implementation of gravity potential and cable lengths.
 
 Only used to check the closed-form derivatives of `softnerf.robot.chain` (tests); the solver uses
-the numpy version, which is ~100x faster for this small, sequential problem.
+the numpy version, which is much faster for this small, sequential problem.
 """
 
 from __future__ import annotations

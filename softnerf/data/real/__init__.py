@@ -2,8 +2,11 @@
 
 - `video`: N evenly spaced, sharp frames per video (or photo folder).
 - `segment`: robot masks behind one interface: colour keying, GrabCut, SAM.
-- `colmap`: camera poses (pycolmap SfM, an existing COLMAP model, a nerfstudio transforms.json),
-  undistortion, the world normalisation (up, centre, scale from the masks' visual hull).
+- `poses`: COLMAP's pose and intrinsics conventions -> ours; `PoseResult`, what every pose source gives.
+- `colmap`: camera poses from pycolmap SfM or an existing COLMAP model.
+- `nerfstudio`: camera poses from a nerfstudio transforms.json.
+- `undistort`: distorted frames resampled onto pinhole cameras.
+- `normalize`: the world frame (up, centre, scale) from the cameras and the masks' visual hull.
 - `importer`: `import_capture`, the end-to-end import.
 
 Needs the `real` extra (pycolmap, opencv-python-headless, imageio-ffmpeg); importing this package does

@@ -5,6 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
+from softnerf.data.capture import CaptureSettings, HandheldPath, PhoneCamera
+from softnerf.data.capture import simulate_capture as run_capture
+from softnerf.data.real.colmap import SfMOptions
+from softnerf.data.real.importer import ImportOptions, import_capture
+
 
 def import_video(
     out: Path,
@@ -65,9 +70,6 @@ def import_video(
         threads: CPU threads for SfM (-1 = all).
         overwrite: replace an existing dataset at --out.
     """
-    from softnerf.data.real.colmap import SfMOptions
-    from softnerf.data.real.importer import ImportOptions, import_capture
-
     options = ImportOptions(
         frames=frames, width=width, segment=segment, sam_checkpoint=sam_checkpoint, sam_model=sam_model,
         hsv_low=hsv_low, hsv_high=hsv_high, test_configs=tuple(test_configs), scale=scale,
@@ -103,12 +105,9 @@ def simulate_capture(
         photos: write a folder of PNG frames per actuation instead of an mp4.
         overwrite: replace an existing capture at --out.
     """
-    from softnerf.data.capture import CaptureSettings, HandheldPath, PhoneCamera
-    from softnerf.data.capture import simulate_capture as run
-
     settings = CaptureSettings(
         actuations=actuations, path=HandheldPath(frames=frames),
         phone=PhoneCamera(width=width, height=height, k1=k1), seed=seed, photos=photos,
     )  # fmt: skip
-    path = run(out, settings, overwrite=overwrite, progress=True)
+    path = run_capture(out, settings, overwrite=overwrite, progress=True)
     print(f"wrote {path}: {actuations} actuations x {frames} frames at {width}x{height}")

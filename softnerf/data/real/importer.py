@@ -30,18 +30,13 @@ from typing import Any
 import numpy as np
 
 from softnerf.data.cameras import Camera
-from softnerf.data.dataset import DatasetWriter, check_target, view_name, write_json, write_png
-from softnerf.data.real.colmap import (
-    PoseResult,
-    SfMError,
-    SfMOptions,
-    normalize_world,
-    read_colmap_model,
-    read_nerfstudio_transforms,
-    run_sfm,
-    undistort,
-)
+from softnerf.data.dataset import DatasetWriter, check_target, view_name, write_compact_json, write_png
+from softnerf.data.real.colmap import SfMOptions, read_colmap_model, run_sfm
+from softnerf.data.real.nerfstudio import read_nerfstudio_transforms
+from softnerf.data.real.normalize import Normalization, normalize_world
+from softnerf.data.real.poses import PoseResult, SfMError
 from softnerf.data.real.segment import make_segmenter, mask_contact_sheet
+from softnerf.data.real.undistort import undistort
 from softnerf.data.real.video import (
     IMAGE_SUFFIXES,
     VIDEO_SUFFIXES,
@@ -462,7 +457,7 @@ def import_capture(
             write_png(writer.path("masks_preview.png"), mask_contact_sheet(sheet_rows))
             if poses.model_dir is not None:
                 shutil.copytree(poses.model_dir, writer.path("colmap"))
-                write_json(writer.path("colmap/frames.json"), _frames_index(acts, views, n_views))
+                write_compact_json(writer.path("colmap/frames.json"), _frames_index(acts, views, n_views))
     finally:
         shutil.rmtree(work, ignore_errors=True)
     say(f"wrote {out} in {time.perf_counter() - start:.1f} s")
@@ -515,7 +510,7 @@ def _import_record(
     table: CableTable,
     options: ImportOptions,
     poses: PoseResult,
-    norm: Any,
+    norm: Normalization,
     distortion: dict[str, list[float]],
     flat: list[int],
     videos: Any,

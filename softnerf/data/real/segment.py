@@ -19,9 +19,13 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
+from PIL import Image, ImageDraw
+
+from softnerf.data.optional import optional_import
+from softnerf.utils import resolve_device
 
 
 class Segmenter(Protocol):
@@ -32,12 +36,21 @@ class Segmenter(Protocol):
     def __call__(self, rgb: np.ndarray) -> np.ndarray: ...
 
 
-def _cv2():
-    try:
-        import cv2
-    except ImportError as exc:
-        raise ImportError("segmentation needs OpenCV: pip install 'softnerf[real]'") from exc
-    return cv2
+def _cv2() -> Any:
+    return optional_import("cv2", "segmentation")
+
+
+def disc(radius: int) -> np.ndarray:
+    """The elliptic structuring element of `radius` pixels (a (2r + 1)-pixel disc)."""
+    cv2 = _cv2()
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+
+
+def dilate(mask: np.ndarray, radius: int) -> np.ndarray:
+    """`mask` (bool) grown by `radius` pixels with a disc; unchanged when radius <= 0."""
+    if radius <= 0:
+        return mask
+    return _cv2().dilate(np.asarray(mask, dtype=np.uint8), disc(radius)).astype(bool)
 
 
 def to_hsv(rgb: np.ndarray) -> np.ndarray:
@@ -84,7 +97,7 @@ class ColorKey:
         max_hole: largest filled hole, as a share of the image area.
         balance: (automatic mode) second pass: the S / V threshold between background and robot is moved
             this share of the way to the first pass's robot median, so that pixels half covered by the
-            robot split evenly (0 = off; 0.3 measured best on H.264 frames of the simulated capture).
+            robot split evenly (0 = off; the default suits H.264 frames of the simulated capture).
     """
 
     hsv_low: tuple[int, int, int] | None = None
@@ -258,10 +271,8 @@ class GrabCut:
         if not init.any():
             return init
         r = max(2, int(round(self.band * min(h, w))))
-        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-        m8 = init.astype(np.uint8)
-        sure_fg = cv2.erode(m8, kernel).astype(bool)
-        near = cv2.dilate(m8, kernel).astype(bool)
+        sure_fg = cv2.erode(init.astype(np.uint8), disc(r)).astype(bool)
+        near = dilate(init, r)
         gc = np.full((h, w), cv2.GC_BGD, dtype=np.uint8)
         gc[near] = cv2.GC_PR_BGD
         gc[init] = cv2.GC_PR_FGD
@@ -322,22 +333,14 @@ class SamSegmenter:
                 "download one yourself (e.g. sam_vit_b_01ec64.pth from the segment-anything project) "
                 "and pass its path"
             )
-        try:
-            from segment_anything import SamPredictor, sam_model_registry
-        except ImportError as exc:
-            raise ImportError(
-                "segment=sam needs the segment-anything package: pip install segment-anything"
-            ) from exc
-        import torch
-
+        sam = optional_import("segment_anything", "segment=sam", install="pip install segment-anything")
         kind = model_type or sam_model_type(checkpoint)
-        if kind not in sam_model_registry:
+        if kind not in sam.sam_model_registry:
             raise ValueError(
-                f"sam_model: unknown SAM model type {kind!r}; one of {sorted(sam_model_registry)}"
+                f"sam_model: unknown SAM model type {kind!r}; one of {sorted(sam.sam_model_registry)}"
             )
-        dev = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
-        model = sam_model_registry[kind](checkpoint=str(checkpoint)).to(dev)
-        self.predictor = SamPredictor(model)
+        model = sam.sam_model_registry[kind](checkpoint=str(checkpoint)).to(resolve_device(device))
+        self.predictor = sam.SamPredictor(model)
         self.prompt = prompt or ColorKey()
         self.points = points
 
@@ -425,8 +428,6 @@ def mask_contact_sheet(
 ) -> np.ndarray:
     """A sheet of mask overlays: one row per actuation (label, [(rgb, mask), ...]), up to `max_cols`
     evenly spaced frames each, tiles `tile_width` wide (aspect kept)."""
-    from PIL import Image, ImageDraw
-
     cv2 = _cv2()
     label_w, pad = 48, 2
     first = rows[0][1][0][0]

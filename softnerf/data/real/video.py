@@ -13,8 +13,11 @@ import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
+from softnerf.data.optional import optional_import
 
 VIDEO_SUFFIXES: tuple[str, ...] = (".mp4", ".mov", ".m4v", ".avi", ".mkv", ".webm", ".mts")
 IMAGE_SUFFIXES: tuple[str, ...] = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -41,14 +44,8 @@ class SelectedFrame:
     source: Path
 
 
-def _cv2():
-    try:
-        import cv2
-    except ImportError as exc:
-        raise ImportError(
-            "reading videos and photos needs OpenCV: pip install 'softnerf[real]' (opencv-python-headless)"
-        ) from exc
-    return cv2
+def _cv2() -> Any:
+    return optional_import("cv2", "reading videos and photos")
 
 
 def sharpness(rgb: np.ndarray) -> float:
