@@ -4,7 +4,7 @@ Train on the intact trunk (or take a trained --run), simulate fresh data of the 
 of the trunk without its last 2 discs, detect on both (the fresh data must NOT be flagged, the damaged
 must), recover by training on the damaged data, and report the detection margins and the 3D metrics
 on the damaged robot's held-out configurations before and after recovery
-(`softnerf.tasks.damage.run_scenario`).
+(`softnerf.experiments.damage_scenario.run_scenario`).
 
 Full scale (the lead's run, once the fast model is good):
     .venv/bin/python benchmarks/damage_scenario.py --data data/default --run runs/fast --iters 5000
@@ -19,12 +19,18 @@ Writes the JSON at --out (default benchmarks/damage_scenario.json), a markdown s
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import time
 from pathlib import Path
 
 import torch
+
+from softnerf.config import preset
+from softnerf.data import simulate_dataset
+from softnerf.experiments.damage_scenario import run_scenario, scenario_markdown
+from softnerf.tasks.damage import DEFAULT_THRESHOLD
+from softnerf.train.trainer import train_run
+from softnerf.utils import atomic_write_text, write_json
 
 
 def main() -> None:
@@ -59,12 +65,6 @@ def main() -> None:
     parser.add_argument("--device", default="auto")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args()
-
-    from softnerf.config import preset
-    from softnerf.data import simulate_dataset
-    from softnerf.tasks.damage import DEFAULT_THRESHOLD, finite_json, run_scenario, scenario_markdown
-    from softnerf.train.trainer import train_run
-    from softnerf.utils import atomic_write_text
 
     if args.threads > 0:
         torch.set_num_threads(args.threads)
@@ -109,8 +109,7 @@ def main() -> None:
         "seconds": round(time.perf_counter() - t0, 1),
         "report": report,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(args.out, json.dumps(finite_json(record), indent=2))
+    write_json(args.out, record)
     md = scenario_markdown(report)
     atomic_write_text(args.out.with_suffix(".md"), md)
     print(md)

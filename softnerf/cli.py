@@ -22,12 +22,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("softnerf.eval.commands:evaluate", "3D and 2D metrics of a trained model on a split"),
     "mesh": ("softnerf.eval.commands:mesh", "export the predicted mesh for given cable lengths"),
     "render": ("softnerf.eval.commands:render", "render the model for given cable lengths and a camera"),
-    "plan": ("softnerf.tasks.commands:plan", "3D-aware motion planning: cable lengths for a target shape"),
-    "damage": ("softnerf.tasks.commands:damage", "damage detection and recovery"),
+    "plan": ("softnerf.experiments.planning_benchmark:plan_command", "3D-aware motion planning: cable lengths for a target shape"),
+    "damage": ("softnerf.experiments.damage_scenario:damage_command", "damage detection and recovery"),
     "import-video": ("softnerf.data.real.commands:import_video", "videos/photos of a real robot -> dataset"),
     "capture": ("softnerf.data.real.commands:simulate_capture", "simulate a hand-held video capture"),
-    "bench": ("softnerf.eval.commands:bench", "reproduction benchmarks (Table II / Fig. 4)"),
-    "demo": ("softnerf.demo:demo", "the quick-start job: small dataset, short training, report"),
+    "bench": ("softnerf.experiments.commands:bench", "reproduction benchmarks (Table II / Fig. 4)"),
+    "demo": ("softnerf.experiments.demo:demo", "the quick-start job: small dataset, short training, report"),
 }
 
 

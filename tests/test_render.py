@@ -5,9 +5,9 @@ import math
 import torch
 
 from softnerf.config import RenderConfig
+from softnerf.model.losses import eikonal_loss
 from softnerf.render.neus import render_neus, sample_along_rays
 from softnerf.render.rays import box_near_far, pixel_rays
-from softnerf.model.losses import eikonal_loss
 
 R = 0.5
 

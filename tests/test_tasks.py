@@ -1,4 +1,5 @@
-"""The plug-in tasks: motion planning and damage detection / recovery (softnerf.tasks).
+"""The plug-in tasks: motion planning and damage detection / recovery (softnerf.tasks), the simulator
+check of a plan (softnerf.experiments.planning_benchmark) and the `plan` and `damage` commands.
 
 Planning is tested on analytic stand-in models whose answer is known; detection on stand-in models
 that ray-cast the simulator's own surface (a tiny trained SoftNeRF is too weak at test budget for a
@@ -8,19 +9,28 @@ damage signal to stand out of its own error).
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
 import torch
 
-from softnerf.robot import TrunkSpec, simulate_shape
+from softnerf.cli import main
+from softnerf.config import tiny
+from softnerf.data import load_dataset, simulate_dataset
+from softnerf.data.blocks import block_average, block_centres
+from softnerf.experiments import planning_benchmark
+from softnerf.experiments.planning_benchmark import Simulator, plan_and_check
+from softnerf.model import SelfModel
+from softnerf.robot import TrunkSpec, simulate_shape, workspace_box
+from softnerf.robot.surface import sweep_mesh
 from softnerf.tasks import damage as dmg
+from softnerf.tasks.cables import from_unit, to_unit
 from softnerf.tasks.planning import (
     PlanConfig,
     centerline_errors,
     centerline_from_mesh,
     check_centerline,
-    check_with_simulator,
     load_centerline,
     plan,
     plan_score,
@@ -88,8 +98,6 @@ class OracleModel:
         self._meshes: dict[tuple, object] = {}
 
     def _mesh(self, cables: np.ndarray):
-        from softnerf.robot.surface import sweep_mesh
-
         key = tuple(np.round(np.asarray(cables, dtype=np.float64), 9))
         if key not in self._meshes:
             s = simulate_shape(self.spec, np.asarray(key))
@@ -111,12 +119,9 @@ class OracleModel:
 @pytest.fixture(scope="module")
 def tiny_model():
     """An untrained tiny SoftNeRF (its initial sphere) over the trunk's workspace; tests copy it."""
-    from softnerf.config import tiny
-    from softnerf.model import SelfModel
-
     spec = TrunkSpec()
     torch.manual_seed(0)
-    return SelfModel.create(tiny(), spec.workspace_box(), spec.cable_length_range, spec.cable_names, "cpu")
+    return SelfModel.create(tiny(), workspace_box(spec), spec.cable_length_range, spec.cable_names, "cpu")
 
 
 def _copy(model):
@@ -249,16 +254,43 @@ def test_check_with_simulator_is_zero_for_the_simulators_own_shape():
     spec = TrunkSpec()
     cables = spec.cable_length_range.mean(axis=1) + np.array([-0.006, 0.0, 0.004, 0.0])
     target = simulate_shape(spec, cables).centerline
-    check = check_with_simulator(spec, cables, target)
+    check = Simulator(spec).check(cables, target)
     assert check["tip_error_mm"] < 1e-6 and check["max_centerline_error_mm"] < 1e-6 and check["converged"]
+
+
+def test_plan_and_check_simulates_each_plan_once(monkeypatch):
+    spec = TrunkSpec()
+    calls = []
+
+    def counting(spec_, cables):
+        calls.append(np.asarray(cables).tolist())
+        return simulate_shape(spec_, cables)
+
+    monkeypatch.setattr(planning_benchmark, "simulate_shape", counting)
+    target = simulate_shape(spec, spec.cable_length_range.mean(axis=1)).centerline
+    config = PlanConfig(samples=32, rounds=2, refine_steps=0)
+    result, report = plan_and_check(AnalyticTrunk(), target, Simulator(spec), config)
+    # without a refinement the final plan is the sampling result: one simulation serves both checks
+    assert result.sampling["cable_lengths"] == result.cable_lengths.tolist() and len(calls) == 1
+    assert report["tip_error_mm"] == report["sampling_check"]["tip_error_mm"]
+
+
+def test_cable_scaling_round_trips_in_numpy_and_torch():
+    cable_range = np.array([[0.18, 0.21], [0.17, 0.2], [0.2, 0.2]])  # the last one empty
+    u = np.array([[0.0, 0.5, 0.25], [1.0, 0.1, 0.0]])
+    lengths = from_unit(u, cable_range)
+    assert np.allclose(lengths[0], [0.18, 0.185, 0.2]) and np.allclose(
+        to_unit(lengths, cable_range)[:, :2], u[:, :2]
+    )
+    t = torch.tensor(u, dtype=torch.float32, requires_grad=True)
+    from_unit(t, cable_range).sum().backward()
+    assert torch.allclose(t.grad, torch.tensor([0.03, 0.03, 0.0]).expand(2, 3))
 
 
 # ----------------------------------------------------------------------------------------- damage
 @pytest.fixture(scope="module")
 def trunk_data(tmp_path_factory):
     """Intact (seed 0), fresh intact (seed 1) and damaged (seed 1, last 2 discs lost) datasets."""
-    from softnerf.data import load_dataset, simulate_dataset
-
     root = tmp_path_factory.mktemp("trunk")
     kw = dict(preset="tiny", configs=6, views=4, test_configs=1, resolution=160, progress=False, workers=1)
     out = {}
@@ -271,10 +303,44 @@ def trunk_data(tmp_path_factory):
     return out
 
 
+def _old_block_pixels(height, width, n):
+    """damage.py's block centres before softnerf.data.blocks (a reference copy)."""
+    h, w = math.ceil(height / n), math.ceil(width / n)
+    rows = torch.arange(h, dtype=torch.float32) * n + min(n, height) / 2 - 0.5
+    cols = torch.arange(w, dtype=torch.float32) * n + min(n, width) / 2 - 0.5
+    rr, cc = torch.meshgrid(rows.clamp(max=height - 1), cols.clamp(max=width - 1), indexing="ij")
+    return torch.stack([cc.reshape(-1), rr.reshape(-1)], dim=-1)
+
+
+def _old_downsample_mask(mask, n):
+    """damage.py's float64 block averages before softnerf.data.blocks (a reference copy)."""
+    m = np.asarray(mask, dtype=np.float64)
+    H, W = m.shape
+    h, w = math.ceil(H / n), math.ceil(W / n)
+    padded, ones = np.zeros((h * n, w * n)), np.zeros((h * n, w * n))
+    padded[:H, :W] = m
+    ones[:H, :W] = 1.0
+    return (padded.reshape(h, n, w, n).sum(axis=(1, 3)) / ones.reshape(h, n, w, n).sum(axis=(1, 3))).reshape(
+        -1
+    )
+
+
+@pytest.mark.parametrize(
+    "shape, n", [((10, 12), 5), ((13, 7), 4), ((160, 160), 20), ((201, 150), 8), ((3, 5), 8)]
+)
+def test_block_helpers_match_the_old_damage_functions(shape, n):
+    rng = np.random.default_rng(shape[0] * 100 + n)
+    mask = rng.random(shape) < 0.4
+    assert torch.equal(block_centres(*shape, n), _old_block_pixels(*shape, n))
+    # float32 now (float64 before): the same values to float32 precision (values in [0, 1])
+    new = block_average(mask, n).numpy().reshape(-1)
+    assert new.dtype == np.float32 and np.abs(new - _old_downsample_mask(mask, n)).max() < 3e-7
+
+
 def test_mask_measures_are_exact_on_a_known_mask():
     mask = np.zeros((10, 12), dtype=bool)
     mask[:5, :6] = True
-    assert np.allclose(dmg.downsample_mask(mask, 5), [1, 0.2, 0, 0, 0, 0])  # blocks of 5: 2 x 3
+    assert np.allclose(block_average(mask, 5).reshape(-1), [1, 0.2, 0, 0, 0, 0])  # blocks of 5: 2 x 3
     pix = dmg.grid_pixels(10, 12, 4).numpy()
     assert pix[:, 0].tolist() == [2, 6, 10] * 2 and pix[:, 1].tolist() == [2] * 3 + [6] * 3
     assert dmg.measure_n("point", type("C", (), {"height": 200, "width": 300})(), None, None) == 8
@@ -296,7 +362,8 @@ def test_detection_flags_the_damaged_robot_not_fresh_intact_data(trunk_data):
     assert "DAMAGE DETECTED" in damaged.summary() and "no damage" in fresh.summary()
     json.dumps(damaged.to_dict())  # strict JSON
     # the stored-reference path: a number kept in model.meta by store_reference
-    err = dmg.store_reference(model, trunk_data["intact"], views=4)
+    err = dmg.reference_error(model, trunk_data["intact"], views=4)
+    dmg.store_reference(model, err, data=trunk_data["intact"].root)
     again = dmg.detect(model, trunk_data["damaged"], views=4)
     assert again.reference_source == "model.meta" and again.reference_error == pytest.approx(err)
     assert again.ratio == pytest.approx(damaged.ratio)
@@ -316,9 +383,6 @@ def test_detection_reference_errors(trunk_data):
 
 
 def test_recovery_writes_curve_and_model_and_keeps_the_original(trunk_data, tiny_model, tmp_path):
-    from softnerf.config import tiny
-    from softnerf.model import SelfModel
-
     model = _copy(tiny_model)
     before = {k: v.clone() for k, v in model.net.state_dict().items()}
     out = tmp_path / "recovered"
@@ -343,9 +407,23 @@ def test_recovery_writes_curve_and_model_and_keeps_the_original(trunk_data, tiny
 
 
 # ----------------------------------------------------------------------------------------- CLI
-def test_cli_plan_and_damage_detect(trunk_data, tiny_model, tmp_path, capsys):
-    from softnerf.cli import main
+def test_cli_plan_help_lists_the_plan_config(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["plan", "--help"])
+    assert exc.value.code == 0
+    text = capsys.readouterr().out
+    for option in (
+        "--target-centerline",
+        "--samples",
+        "--refine-steps",
+        "--elites",
+        "--tip-points",
+        "--seed",
+    ):
+        assert option in text
 
+
+def test_cli_plan_and_damage_detect(trunk_data, tiny_model, tmp_path, capsys):
     intact = trunk_data["intact"]
     run = tmp_path / "run"
     run.mkdir()
@@ -377,6 +455,11 @@ def test_cli_plan_and_damage_detect(trunk_data, tiny_model, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["plan", "--run", str(run), "--target-cables", "0.19", "0.19", "0.19", "--device", "cpu"])
     assert exc.value.code == 1 and "expected 4 finite cable lengths" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:  # PlanConfig's own check, through the generated options
+        main(
+            ["plan", "--run", str(run), "--target-centerline", str(tmp_path / "target.npy"), "--points", "1"]
+        )
+    assert exc.value.code == 1 and "PlanConfig.points" in capsys.readouterr().err
 
     bad = target.copy()
     bad[3] = np.nan

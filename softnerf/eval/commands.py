@@ -1,5 +1,4 @@
-"""CLI commands of the evaluation stage: `softnerf eval`, `softnerf mesh`, `softnerf render` and
-`softnerf bench`."""
+"""CLI commands of the evaluation stage: `softnerf eval`, `softnerf mesh` and `softnerf render`."""
 
 from __future__ import annotations
 
@@ -7,7 +6,13 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-import tyro
+from PIL import Image
+
+from softnerf.data import load_dataset
+from softnerf.eval.evaluate import evaluate as evaluate_model
+from softnerf.eval.plots import model_image, save_png, scaled_camera, side_by_side
+from softnerf.model import SelfModel
+from softnerf.utils import atomic_write
 
 
 def _check_run(run: Path) -> None:
@@ -37,9 +42,6 @@ def evaluate(
             0: 3D metrics only).
         device: "auto", "cpu" or "cuda".
     """
-    from softnerf.data import load_dataset
-    from softnerf.eval.evaluate import evaluate as evaluate_model
-    from softnerf.model import SelfModel
 
     _check_run(run)
     if not Path(data).exists():
@@ -65,8 +67,6 @@ def mesh(
         resolution: grid points per axis of the marching-cubes grid.
         device: "auto", "cpu" or "cuda".
     """
-    from softnerf.model import SelfModel
-    from softnerf.utils import atomic_write
 
     _check_run(run)
     out = Path(out)
@@ -111,9 +111,6 @@ def render(
         compare: put the frame's own image (or mask for --what mask) on the left.
         device: "auto", "cpu" or "cuda".
     """
-    from softnerf.data import load_dataset
-    from softnerf.eval.plots import model_image, save_png, scaled_camera, side_by_side
-    from softnerf.model import SelfModel
 
     _check_run(run)
     out = Path(out)
@@ -141,98 +138,9 @@ def render(
         else:
             ref = dataset.load_image(f)
         if ref.shape[:2] != image.shape[:2]:
-            from PIL import Image
-
             ref = np.asarray(Image.fromarray(ref).resize((image.shape[1], image.shape[0]), Image.NEAREST))
         image = side_by_side([ref, image])
     save_png(out, image)
     print(
         f"wrote {out} ({image.shape[1]} x {image.shape[0]}, {what}, cables {np.round(lengths, 5).tolist()})"
     )
-
-
-def bench(
-    name: tyro.conf.Positional[Literal["reproduce"]],
-    data: Path,
-    out: Path,
-    budget: Literal["cpu", "paper", "tiny"] = "cpu",
-    methods: tuple[Literal["trbst", "softnerf_no_error_guide", "softnerf"], ...] = (
-        "trbst",
-        "softnerf_no_error_guide",
-        "softnerf",
-    ),
-    iters: int | None = None,
-    eval_every: int | None = None,
-    eval_configs: int | None = None,
-    resolution: int | None = None,
-    curve_resolution: int | None = None,
-    views: int | None = None,
-    threads: int | None = None,
-    seed: int = 0,
-    device: str = "auto",
-    resume: bool = False,
-    progress: bool = True,
-) -> None:
-    """Reproduction benchmarks. `reproduce`: Table II and Fig. 4: trains TRBST, SoftNeRF without
-    error-guided sampling and SoftNeRF on one dataset with one budget, evaluates them on its test
-    split and writes OUT/report.md (tables, figures, command, machine, times).
-
-    Args:
-        name: the benchmark: reproduce.
-        data: a simulated dataset folder (`softnerf simulate`), with a test split.
-        out: the output folder (new or empty, unless --resume).
-        budget: tiny (seconds, tests), cpu (about 30 min on a 2-core CPU) or paper (the paper's 100k
-            iterations, for a GPU).
-        methods: the rows of Table II to run.
-        iters: iterations per method (default: the budget's); the schedule is scaled to it.
-        eval_every: iterations between the Fig. 4 evaluations (default: the budget's).
-        eval_configs: test configurations of the Fig. 4 evaluations (default: the budget's).
-        resolution: marching-cubes resolution of the final evaluation (default: the budget's).
-        curve_resolution: marching-cubes resolution of the Fig. 4 evaluations (default: the budget's).
-        views: views per test configuration for the mask metrics (default: the budget's).
-        threads: torch CPU threads (default: the budget's; 0 = all cores).
-        seed: seed of every method's initialisation and data order.
-        device: "auto", "cpu" or "cuda".
-        resume: keep the methods already finished in OUT (same options required), redo the rest.
-        progress: show progress bars.
-    """
-    from softnerf.eval.reproduce import reproduce
-
-    if name != "reproduce":
-        raise ValueError(f"bench: unknown benchmark {name!r}; available: reproduce")
-    results = reproduce(
-        data,
-        out,
-        budget=budget,
-        methods=methods,
-        iters=iters,
-        eval_every=eval_every,
-        eval_configs=eval_configs,
-        resolution=resolution,
-        curve_resolution=curve_resolution,
-        views=-1 if views is None else views,
-        threads=threads,
-        device=device,
-        seed=seed,
-        resume=resume,
-        progress=progress,
-    )
-    print_summary(results)
-    print(f"wrote {Path(out) / 'report.md'} ({results['total_seconds']:.0f} s)")
-
-
-def print_summary(results: dict) -> None:
-    """Print Table II (ours and the paper's rows) and the training times of a reproduction."""
-    from softnerf.eval.report import TABLE_COLUMNS, table2_rows
-
-    headers = ["method", "source"] + [h.split(" ↓")[0].split(" ↑")[0] for _, h, _ in TABLE_COLUMNS]
-    rows = table2_rows(results)
-    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(headers)]
-    print("  ".join(h.ljust(w) for h, w in zip(headers, widths)))
-    for r in rows:
-        print("  ".join(c.ljust(w) for c, w in zip(r, widths)))
-    for method, rec in results["methods"].items():
-        print(
-            f"{method}: {rec['iterations']} iterations, train {rec['train_seconds']:.0f} s, "
-            f"curve evals {rec['curve_eval_seconds']:.0f} s, final eval {rec['final_eval_seconds']:.0f} s"
-        )

@@ -1,8 +1,8 @@
-"""Figures of the reproduction: Fig. 4 (convergence) and Fig. 3-style predicted vs ground-truth shapes.
+"""Figures: convergence curves (Fig. 4), predicted vs ground-truth shapes (Fig. 3), model images.
 
-Everything is drawn with matplotlib's Agg backend (no display needed) and written atomically as PNG.
-Shapes are rendered with the project's own ray caster (`softnerf.data.raycast`), the renderer that
-made the dataset, so a predicted and a ground-truth mesh look exactly alike where they agree.
+Drawn with matplotlib's Agg backend (no display needed) and written atomically as PNG. Shapes are
+rendered with the ray caster that made the dataset (`softnerf.data.raycast`), so a predicted and a
+ground-truth mesh look exactly alike where they agree.
 """
 
 from __future__ import annotations
@@ -18,9 +18,9 @@ import trimesh
 from PIL import Image
 
 from softnerf.data.cameras import Camera, camera_rig, rig_radius_for_box
+from softnerf.data.raycast import DEFAULT_SHADING, render_mesh
 from softnerf.utils import atomic_write
 
-CURVE_COLORS = {"trbst": "tab:red", "softnerf_no_error_guide": "tab:orange", "softnerf": "tab:blue"}
 OVERLAY_BOTH = (0.80, 0.80, 0.80)
 OVERLAY_MISSED = (0.90, 0.20, 0.20)  # ground truth only: the prediction misses it
 OVERLAY_EXTRA = (0.20, 0.45, 0.95)  # prediction only: surface that is not there
@@ -66,15 +66,17 @@ def plot_convergence(
     path: Path,
     labels: Mapping[str, str] | None = None,
     title: str = "",
+    colors: Mapping[str, str] | None = None,
 ) -> None:
     """Fig. 4: completion ratio (2 cm, %) and Chamfer-L1 (cm) against iterations and training seconds.
 
     Args:
-        curves: method -> evaluation points, each with "iter", "seconds", "completion_ratio_2cm" and
+        curves: name -> evaluation points, each with "iter", "seconds", "completion_ratio_2cm" and
             "chamfer_l1_cm" (None or inf for a failed mesh: drawn as a gap).
         path: the PNG to write.
-        labels: method -> legend label.
+        labels: name -> legend label.
         title: the figure title.
+        colors: name -> matplotlib colour (default: the colour cycle).
     """
     plt = _pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), sharex="col")
@@ -90,7 +92,7 @@ def plot_convergence(
                 continue
             x, y = _series(curve, x_key, y_key)
             label = (labels or {}).get(method, method)
-            ax.plot(x, y, marker="o", markersize=3, color=CURVE_COLORS.get(method), label=label)
+            ax.plot(x, y, marker="o", markersize=3, color=(colors or {}).get(method), label=label)
         ax.grid(alpha=0.3)
     axes[0, 0].set_ylabel("completion ratio, 2 cm (%)")
     axes[1, 0].set_ylabel("Chamfer-L1 (cm)")
@@ -145,8 +147,6 @@ def scaled_camera(camera: Camera, width: int) -> Camera:
 def render_shape(mesh: trimesh.Trimesh | None, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
     """(rgb uint8 (H, W, 3), mask bool (H, W)) of a mesh with the dataset's renderer; an empty or
     missing mesh gives the plain background."""
-    from softnerf.data.raycast import DEFAULT_SHADING, render_mesh
-
     if mesh is None or len(mesh.faces) == 0:
         bg = np.clip(np.rint(np.asarray(DEFAULT_SHADING.background) * 255), 0, 255).astype(np.uint8)
         rgb = np.broadcast_to(bg, (camera.height, camera.width, 3)).copy()

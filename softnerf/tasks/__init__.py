@@ -2,11 +2,14 @@
 
 - `softnerf.tasks.planning`: 3D-aware motion planning (shape servoing): `plan(model, centerline)`.
 - `softnerf.tasks.damage`: damage detection `detect(model, dataset)` and recovery
-  `recover(model, dataset, out)`, and the paper's simulated experiment `run_scenario`.
+  `recover(model, dataset, out)`.
+
+The experiments built on them (the damage scenario, the planning benchmark with its simulator check)
+are in `softnerf.experiments`.
 """
 
-from softnerf.tasks.damage import DetectionReport, RecoveryResult, detect, recover, run_scenario
-from softnerf.tasks.planning import PlanConfig, PlanResult, load_centerline, plan, plan_and_check
+from softnerf.tasks.damage import DetectionReport, RecoveryResult, detect, recover, store_reference
+from softnerf.tasks.planning import PlanConfig, PlanResult, load_centerline, plan, plan_score
 
 __all__ = [
     "DetectionReport",
@@ -16,7 +19,7 @@ __all__ = [
     "detect",
     "load_centerline",
     "plan",
-    "plan_and_check",
+    "plan_score",
     "recover",
-    "run_scenario",
+    "store_reference",
 ]

@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
-import json
+import shutil
 import time
 from pathlib import Path
+
+from softnerf.config import preset
+from softnerf.data import load_dataset, simulate_dataset
+from softnerf.eval.evaluate import evaluate
+from softnerf.train.trainer import train_run
+from softnerf.utils import atomic_write_text, write_json
 
 
 def demo(
@@ -30,14 +36,6 @@ def demo(
         device: auto, cpu or cuda.
         overwrite: replace an existing OUT.
     """
-    import shutil
-
-    from softnerf.config import preset
-    from softnerf.data import load_dataset, simulate_dataset
-    from softnerf.eval.evaluate import evaluate
-    from softnerf.train.trainer import train_run
-    from softnerf.utils import atomic_write_text
-
     out = Path(out)
     if out.exists() and any(out.iterdir()):
         if not overwrite:
@@ -45,7 +43,7 @@ def demo(
         shutil.rmtree(out)
     t0 = time.perf_counter()
     data = simulate_dataset(
-        out / "data", preset="default", configs=configs, views=views, resolution=resolution,
+        out / "data", preset="fast", configs=configs, views=views, resolution=resolution,
         test_configs=test_configs, seed=0,
     )  # fmt: skip
     t_sim = time.perf_counter() - t0
@@ -73,6 +71,6 @@ def demo(
         "A demo-sized run: see docs/results for the full-size numbers.",
     ]
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
-    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2, default=float))
+    write_json(out / "metrics.json", metrics)
     print("\n".join(lines))
     print(f"\nreport: {out / 'report.md'}")

@@ -1,32 +1,14 @@
-"""The Table II / Fig. 4 reproduction: three methods, one dataset, one budget, one report.
+"""The Table II / Fig. 4 reproduction: the rows of Table II trained on one dataset with one budget.
 
-    from softnerf.eval.reproduce import reproduce
-    results = reproduce("data/default", "runs/table2", budget="cpu")
+    from softnerf.experiments.reproduce import reproduce
+    results = reproduce("data/default", "runs/table2", budget="fast")
 
-Methods (the rows of Table II):
-- `trbst`: the TRBST baseline (positional encodings, two branches, occupancy rendering without
-  transmittance), trained from the masks with uniform pixel sampling; its shape is the level set
-  occupancy = `cfg.trbst.occupancy_threshold` (through `SelfModel.mesh`);
-- `softnerf_no_error_guide`: SoftNeRF with error-guided sampling off (the paper's ablation);
-- `softnerf`: SoftNeRF.
-
-Each method trains for the same number of iterations from the same preset and seed. During training a
-callback measures, every `eval_every` iterations and at iteration 0, the 3D metrics on a few test
-configurations (`eval_configs`, evenly spaced over the test split) at a cheap marching-cubes resolution
-(`curve_resolution`) with fewer surface samples (`curve_points`): the Fig. 4 curves, against iterations
-and against training wall-clock (the callback's own time excluded). It changes nothing in the training:
-no random numbers are drawn and the model is only read. After training, `evaluate()` measures the whole
-test split (Table II).
-
-Budgets (`BUDGETS`):
-- `tiny`: seconds; for tests.
-- `cpu`: the `fast` preset at a third of its iterations, so that all three methods train in about
-  30 minutes on a 2-core CPU (the preset itself is sized for one method in that time); the schedule
-  (warm-up, coarse phase, error-map refreshes, level activation, cos-annealing) is scaled with the
-  iterations so that its proportions stay the preset's. No mask metrics (views 0): rendering one
-  200 x 200 view costs minutes on such a CPU (measured: 200-240 s on one loaded core), more than the
-  whole 3D evaluation of a configuration; `views=1` adds them.
-- `paper`: the paper's numbers (100k iterations, 10k coarse), for a GPU.
+Every row (`ROWS`: a named change of the budget's config) trains for the same iterations from the same
+preset and seed. A trainer callback (`CurveRecorder`) measures the 3D metrics on a few test
+configurations every `eval_every` iterations and at iteration 0, cheaply (coarse marching cubes, fewer
+surface samples): the Fig. 4 curves, against iterations and against training wall-clock without the
+callback's own time. It only reads the model and draws no random numbers, so the training is the same
+with or without it. After training, `evaluate` measures the whole test split (Table II).
 
 Output folder::
 
@@ -34,8 +16,8 @@ Output folder::
     OUT/results.json              everything report.md is made of
     OUT/curves.csv, curves.json   the Fig. 4 data
     OUT/fig4_convergence.png      Fig. 4
-    OUT/shapes_<method>.png       predicted vs ground truth for two test configurations
-    OUT/runs/<method>/            a `softnerf train` run folder (config.json, log.csv, model.pt, ...)
+    OUT/shapes_<row>.png          predicted vs ground truth for two test configurations
+    OUT/runs/<row>/               a training run folder (config.json, log.csv, model.pt, ...)
                                   + reproduce.json (times, curve, metrics) + eval_test/metrics.json
 """
 
@@ -50,26 +32,22 @@ import logging
 import math
 import shutil
 import time
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import torch
 import trimesh
+import tyro
 
-from softnerf.config import Config
+from softnerf.config import Config, PresetName
 from softnerf.config import preset as make_preset
-from softnerf.eval.calibrate import (
-    CURVE_CONFIGS,
-    CURVE_POINTS,
-    calibrate_if_possible,
-    configs_with_meshes,
-    labelled_points,
-)
+from softnerf.data import load_dataset
+from softnerf.data.labelled import LabelledPoints, configs_with_meshes, labelled_points
+from softnerf.eval.evaluate import evaluate
 from softnerf.eval.metrics import (
     DEFAULT_POINTS,
     MESH_KEYS,
@@ -78,43 +56,75 @@ from softnerf.eval.metrics import (
     point_metrics,
     sample_surface,
 )
-from softnerf.eval.report import command_line, label, machine_info, write_report
-from softnerf.utils import atomic_write_text, pick_evenly, resolve_device
+from softnerf.eval.plots import figure_camera, plot_convergence, plot_shapes
+from softnerf.eval.report import command_line, machine_info
+from softnerf.experiments.table2_report import ROW_COLORS, label, write_report
+from softnerf.render.mesh import padded_bounds
+from softnerf.train.trainer import Trainer, finish_run
+from softnerf.utils import atomic_write_text, json_ready, pick_evenly, resolve_device, write_json
 
 log = logging.getLogger(__name__)
 
 FORMAT = "softnerf-reproduce/1"
-METHODS: tuple[str, ...] = ("trbst", "softnerf_no_error_guide", "softnerf")
-MethodName = Literal["trbst", "softnerf_no_error_guide", "softnerf"]
-BudgetName = Literal["cpu", "paper", "tiny"]
-CURVE_FIELDS = ["method", "iter", "seconds", "step_seconds", *MESH_KEYS, "failed"]
 SCALED_SCHEDULE = ("warmup_iters", "coarse_iters", "cos_anneal_iters", "level_every", "error_refresh_every")
+CURVE_FIELDS = ["method", "iter", "seconds", "step_seconds", *MESH_KEYS, "failed"]
+# the cheaper surface calibration of every Fig. 4 point (a method that calibrates its level)
+CURVE_CONFIGS = 2
+CURVE_POINTS = 10_000
+
+
+def _with(changes: dict[str, Any]) -> Callable[[Config], Config]:
+    """A row: a copy of the base config with `changes` ({"method": .., "section.field": ..})."""
+
+    def make(base: Config) -> Config:
+        cfg = copy.deepcopy(base)
+        for key, value in changes.items():
+            *sections, name = key.split(".")
+            target = cfg
+            for section in sections:
+                target = getattr(target, section)
+            if not hasattr(target, name):
+                raise ValueError(f"ROWS: the config has no field {key!r}")
+            setattr(target, name, value)
+        return cfg
+
+    return make
+
+
+# The rows of Table II in the paper's order: name -> its config from the budget's (scaled) preset.
+ROWS: dict[str, Callable[[Config], Config]] = {
+    "trbst": _with({"method": "trbst", "train.error_guide": False}),  # as published: uniform pixels
+    "softnerf_no_error_guide": _with({"method": "softnerf", "train.error_guide": False}),  # the ablation
+    "softnerf": _with({"method": "softnerf", "train.error_guide": True}),
+}
+METHODS: tuple[str, ...] = tuple(ROWS)
+RowName = Literal[METHODS]  # type: ignore[valid-type]
 
 
 @dataclass(frozen=True)
 class Budget:
-    """How much training and evaluation a reproduction gets.
+    """How much training and evaluation a reproduction gets (`BUDGETS`, one per preset).
 
     Attributes:
-        name: "tiny", "cpu" or "paper".
-        preset: the model/training preset (`softnerf.config`).
-        iters: iterations per method; None: the preset's times `iters_fraction`.
+        name: the budget of `BUDGETS` it starts from (tiny, fast or paper).
+        preset: the model and training preset (`softnerf.config`).
+        iters: iterations per row; None: the preset's times `iters_fraction`. The schedule is scaled.
         iters_fraction: see `iters`.
-        eval_every: iterations between curve evaluations; None: iters / `eval_points`, rounded to a
-            multiple of the preset's log_every.
+        eval_every: iterations between the Fig. 4 evaluations; None: iters / `eval_points`, rounded to
+            a multiple of the preset's log_every.
         eval_points: see `eval_every`.
-        eval_configs: test configurations of the curve evaluations.
-        curve_resolution: marching-cubes grid points per axis of the curve evaluations.
-        curve_points: surface samples per mesh of the curve evaluations.
-        final_resolution: grid points per axis of the final evaluation (Table II).
-        final_views: views per test configuration rendered for the mask metrics (None: all).
+        eval_configs: test configurations of the Fig. 4 evaluations.
+        curve_resolution: marching-cubes grid points per axis of the Fig. 4 evaluations.
+        curve_points: surface samples per mesh of the Fig. 4 evaluations.
+        final_resolution: marching-cubes grid points per axis of the final evaluation (Table II).
+        final_views: views per test configuration rendered for the mask metrics (None: all, 0: none).
         final_points: surface samples per mesh of the final evaluation.
-        threads: CPU threads for torch (0: all cores).
+        threads: torch CPU threads (0: all cores).
         figure_width: pixels per panel of the shape pictures.
     """
 
-    name: str
-    preset: str
+    name: Annotated[PresetName, tyro.conf.arg(name="budget")]
+    preset: PresetName
     iters: int | None = None
     iters_fraction: float = 1.0
     eval_every: int | None = None
@@ -128,15 +138,38 @@ class Budget:
     threads: int = 0
     figure_width: int = 320
 
+    def __post_init__(self) -> None:
+        minimum = {
+            "iters": 1,
+            "eval_every": 1,
+            "eval_points": 1,
+            "eval_configs": 1,
+            "curve_resolution": 8,
+            "curve_points": 1,
+            "final_resolution": 8,
+            "final_views": 0,
+            "final_points": 1,
+            "threads": 0,
+            "figure_width": 1,
+        }
+        for name, low in minimum.items():
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, int) and value >= low):
+                raise ValueError(f"budget.{name}: expected an integer >= {low}, got {value!r}")
+        if not self.iters_fraction > 0:
+            raise ValueError(f"budget.iters_fraction: expected a number > 0, got {self.iters_fraction!r}")
+
 
 BUDGETS: dict[str, Budget] = {
     "tiny": Budget(
         name="tiny", preset="tiny", iters=30, eval_every=10, eval_configs=2, curve_resolution=32,
         curve_points=2000, final_resolution=40, final_views=1, final_points=5000, threads=1, figure_width=96,
     ),
-    "cpu": Budget(
-        name="cpu", preset="fast", iters_fraction=1 / 3, eval_points=10, eval_configs=3, curve_resolution=128,
-        curve_points=20_000, final_resolution=256, final_views=0, final_points=DEFAULT_POINTS,
+    # the preset at a third of its iterations: all three rows in the time the preset trains one
+    "fast": Budget(
+        name="fast", preset="fast", iters_fraction=1 / 3, eval_points=10, eval_configs=3,
+        curve_resolution=128, curve_points=20_000, final_resolution=256, final_views=0,
+        final_points=DEFAULT_POINTS,
     ),
     "paper": Budget(
         name="paper", preset="paper", iters_fraction=1.0, eval_points=20, eval_configs=4,
@@ -160,34 +193,21 @@ def scale_schedule(cfg: Config, iters: int) -> Config:
     return out
 
 
-def method_config(method: str, base: Config) -> Config:
+def row_config(row: str, base: Config) -> Config:
     """The config of one row of Table II from the budget's (scaled) preset."""
-    cfg = copy.deepcopy(base)
-    if method == "trbst":
-        cfg.method = "trbst"
-        cfg.train.error_guide = False  # the baseline as published: uniform pixels
-    elif method == "softnerf_no_error_guide":
-        cfg.method = "softnerf"
-        cfg.train.error_guide = False
-    elif method == "softnerf":
-        cfg.method = "softnerf"
-        cfg.train.error_guide = True
-    else:
-        raise ValueError(f"methods: unknown method {method!r}; choose from {', '.join(METHODS)}")
-    return cfg
+    if row not in ROWS:
+        raise ValueError(f"methods: unknown row {row!r}; choose from {', '.join(ROWS)}")
+    return ROWS[row](base)
 
 
 @dataclass(frozen=True)
 class Plan:
-    """A budget resolved against its preset and the caller's overrides."""
+    """A budget resolved against its preset: the base config, iterations and evaluation period."""
 
     budget: Budget
     base: Config
     iters: int
     eval_every: int
-    final_resolution: int
-    final_views: int | None
-    threads: int
     seed: int
 
     def to_dict(self) -> dict[str, Any]:
@@ -195,9 +215,6 @@ class Plan:
         d.update(
             iters=self.iters,
             eval_every=self.eval_every,
-            final_resolution=self.final_resolution,
-            final_views=self.final_views,
-            threads=self.threads,
             seed=self.seed,
             scaled_schedule=self.iters != make_preset(self.budget.preset).train.iters,
             schedule={k: getattr(self.base.train, k) for k in SCALED_SCHEDULE},
@@ -205,59 +222,29 @@ class Plan:
         return d
 
 
-def make_plan(
-    budget: str | Budget,
-    iters: int | None = None,
-    eval_every: int | None = None,
-    eval_configs: int | None = None,
-    resolution: int | None = None,
-    curve_resolution: int | None = None,
-    views: int | None = -1,
-    threads: int | None = None,
-    seed: int = 0,
-) -> Plan:
-    """Resolve a budget (name or `Budget`) and overrides into iterations, evaluation period and configs.
+def get_budget(budget: str | Budget) -> Budget:
+    if isinstance(budget, Budget):
+        return budget
+    if budget not in BUDGETS:
+        raise ValueError(f"budget: unknown budget {budget!r}; choose from {', '.join(BUDGETS)}")
+    return BUDGETS[budget]
 
-    `views=-1` keeps the budget's final_views (None means all views)."""
-    if isinstance(budget, str):
-        if budget not in BUDGETS:
-            raise ValueError(f"budget: unknown budget {budget!r}; choose from {', '.join(BUDGETS)}")
-        b = BUDGETS[budget]
-    else:
-        b = budget
-    if eval_configs is not None:
-        b = dataclasses.replace(b, eval_configs=eval_configs)
-    if curve_resolution is not None:
-        b = dataclasses.replace(b, curve_resolution=curve_resolution)
-    if b.eval_configs < 1:
-        raise ValueError(f"eval_configs: need at least 1 curve configuration, got {b.eval_configs}")
-    if b.curve_resolution < 8:
-        raise ValueError(f"curve_resolution: need at least 8, got {b.curve_resolution}")
+
+def make_plan(budget: str | Budget, seed: int = 0) -> Plan:
+    """Resolve a budget (name or `Budget`) into iterations, evaluation period and the base config."""
+    b = get_budget(budget)
     preset_cfg = make_preset(b.preset)
-    n = iters if iters is not None else b.iters
-    if n is None:
-        n = max(1, round(preset_cfg.train.iters * b.iters_fraction))
-    if n < 1:
-        raise ValueError(f"iters: must be >= 1, got {n}")
+    n = b.iters if b.iters is not None else max(1, round(preset_cfg.train.iters * b.iters_fraction))
     base = scale_schedule(preset_cfg, n)
     base.train.seed = seed
-    k = eval_every if eval_every is not None else b.eval_every
+    base.train.threads = b.threads
+    k = b.eval_every
     if k is None:
         step = base.train.log_every
         k = max(step, round(n / b.eval_points / step) * step)
-    if k < 1:
-        raise ValueError(f"eval_every: must be >= 1, got {k}")
     # The trainer calls back every log_every iterations: make the evaluations fall on those calls.
     base.train.log_every = math.gcd(base.train.log_every, k)
-    res = b.final_resolution if resolution is None else resolution
-    if res < 8:
-        raise ValueError(f"resolution: need at least 8, got {res}")
-    final_views = b.final_views if views == -1 else views
-    if final_views is not None and final_views < 0:
-        raise ValueError(f"views: must be >= 0 or None (all), got {final_views}")
-    t = b.threads if threads is None else threads
-    base.train.threads = t
-    return Plan(b, base, n, k, res, final_views, t, seed)
+    return Plan(b, base, n, k, seed)
 
 
 # ---------------------------------------------------------------- the curves (Fig. 4)
@@ -268,54 +255,14 @@ def _load_mesh(path: Path) -> trimesh.Trimesh:
     return mesh
 
 
-@contextmanager
-def denormals_kept() -> Iterator[None]:
-    """Evaluate with denormal numbers kept, then flush them again (as `Trainer` sets it up).
-
-    `setup_cpu` turns on flush-to-zero for the whole process (faster training steps), and under it
-    SciPy's cKDTree (1.17, default balanced compact tree) was seen to crash (SIGSEGV) while building a
-    tree of a ground-truth mesh's surface samples: every metric here runs with it off.
-    """
-    torch.set_flush_denormal(False)
-    try:
-        yield
-    finally:
-        torch.set_flush_denormal(True)
-
-
-class FlushedQueries:
-    """A model whose `mesh` and `render` run with denormals flushed (fast network queries) while the
-    code around them (the metrics of `evaluate`) runs inside `denormals_kept`."""
-
-    def __init__(self, model: Any):
-        self.model = model
-
-    def mesh(self, cable_lengths: Any, resolution: int = 256) -> Any:
-        torch.set_flush_denormal(True)
-        try:
-            return self.model.mesh(cable_lengths, resolution=resolution)
-        finally:
-            torch.set_flush_denormal(False)
-
-    def render(self, camera: Any, cable_lengths: Any, with_rgb: bool = True) -> dict[str, np.ndarray]:
-        torch.set_flush_denormal(True)
-        try:
-            return self.model.render(camera, cable_lengths, with_rgb=with_rgb)
-        finally:
-            torch.set_flush_denormal(False)
-
-
-def _strict(value: float) -> float | None:
-    return float(value) if math.isfinite(value) else None
-
-
 class CurveRecorder:
     """The Trainer callback that measures the Fig. 4 curves.
 
     Every `every` iterations (and at the last one) it extracts the model's mesh for each curve
     configuration and measures it against the ground truth (sampled once, seed 1; the prediction with
-    seed 0, as `mesh_metrics`). `seconds` is the training wall-clock since `start()` minus the time
-    spent in this callback; `step_seconds` the trainer's own step time.
+    seed 0, as `mesh_metrics`). A method that calibrates its surface level is calibrated first, on
+    labelled points of the training meshes drawn once. `seconds` is the training wall-clock since
+    `start()` minus the time spent in this callback; `step_seconds` the trainer's own step time.
     """
 
     def __init__(
@@ -329,7 +276,7 @@ class CurveRecorder:
     ):
         self.configs = [int(c) for c in configs]
         self.dataset = dataset
-        self.calibration_points = None  # TRBST: labelled points drawn at the first record, then reused
+        self.calibration_points: LabelledPoints | None = None
         self.lengths = dataset.configs("test")
         self.resolution = resolution
         self.n_points = n_points
@@ -340,8 +287,7 @@ class CurveRecorder:
             path = dataset.mesh_path(c)
             if path is None:
                 raise ValueError(f"{dataset.root}: test configuration {c} has no ground-truth mesh (meshes/)")
-            with denormals_kept():
-                self.gt_points[c] = sample_surface(_load_mesh(path), n_points, seed=1)
+            self.gt_points[c] = sample_surface(_load_mesh(path), n_points, seed=1)
         self.points: list[dict[str, Any]] = []
         self.eval_seconds = 0.0  # time spent in evaluations after start()
         self._t0: float | None = None
@@ -352,37 +298,41 @@ class CurveRecorder:
 
     def measure(self, model: Any) -> tuple[dict[str, float], int]:
         """Mean mesh metrics over the curve configurations and the number of empty predictions."""
-        preds = {c: model.mesh(np.asarray(self.lengths[c]), resolution=self.resolution) for c in self.configs}
         per_config: dict[str, dict[str, float]] = {}
         failed = 0
-        with denormals_kept():
-            for c, pred in preds.items():
-                if pred is None or len(pred.faces) == 0 or not float(pred.area) > 0:
-                    per_config[str(c)] = failed_mesh_metrics()
-                    failed += 1
-                else:
-                    pred_points = sample_surface(pred, self.n_points, seed=0)
-                    per_config[str(c)] = point_metrics(pred_points, self.gt_points[c])
+        for c in self.configs:
+            pred = model.mesh(np.asarray(self.lengths[c]), resolution=self.resolution)
+            if pred is None or len(pred.faces) == 0 or not float(pred.area) > 0:
+                per_config[str(c)] = failed_mesh_metrics()
+                failed += 1
+            else:
+                pred_points = sample_surface(pred, self.n_points, seed=0)
+                per_config[str(c)] = point_metrics(pred_points, self.gt_points[c])
         return mean_metrics(per_config), failed
+
+    def calibrate(self, model: Any) -> dict[str, Any] | None:
+        """Calibrate the model's surface level when its method has one to calibrate and the training
+        split has ground-truth meshes; None otherwise."""
+        if not model.net.calibrates_surface:
+            return None
+        if self.calibration_points is None:
+            if not configs_with_meshes(self.dataset):
+                return None
+            self.calibration_points = labelled_points(
+                self.dataset, model.scene_box, configs=CURVE_CONFIGS, points=CURVE_POINTS
+            )
+        return model.calibrate_surface(self.calibration_points)
 
     def record(self, iteration: int, model: Any, step_seconds: float) -> dict[str, Any]:
         t = time.perf_counter()
         seconds = 0.0 if self._t0 is None else t - self._t0 - self.eval_seconds
-        if (
-            self.calibration_points is None
-            and getattr(model, "method", None) == "trbst"
-            and configs_with_meshes(self.dataset)
-        ):
-            self.calibration_points = labelled_points(
-                self.dataset, model.scene_box, configs=CURVE_CONFIGS, points=CURVE_POINTS
-            )
-        level = calibrate_if_possible(model, self.dataset, samples=self.calibration_points)
+        level = self.calibrate(model)
         mean, failed = self.measure(model)
         point = {
             "iter": int(iteration),
             "seconds": round(max(0.0, seconds), 3),
             "step_seconds": round(float(step_seconds), 3),
-            **{k: _strict(mean[k]) for k in MESH_KEYS},
+            **json_ready({k: mean[k] for k in MESH_KEYS}),  # inf (a failed mesh) -> None
             "failed": failed,
         }
         if level is not None:
@@ -399,7 +349,7 @@ class CurveRecorder:
                 self.record(it, trainer.model, trainer.elapsed)
 
 
-# ---------------------------------------------------------------- one method
+# ---------------------------------------------------------------- one row
 def _now() -> str:
     return datetime.now(timezone.utc).astimezone().isoformat(timespec="seconds")
 
@@ -409,10 +359,6 @@ def _read_json(path: Path) -> dict[str, Any]:
         return json.loads(Path(path).read_text())
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: not valid JSON ({exc})") from exc
-
-
-def _write_json(path: Path, data: Any) -> None:
-    atomic_write_text(Path(path), json.dumps(data, indent=2, allow_nan=False) + "\n")
 
 
 def train_method(
@@ -427,14 +373,11 @@ def train_method(
 ) -> dict[str, Any]:
     """Train one row of Table II into `run` with the curve callback, evaluate it on the test split,
     and return (and write as run/reproduce.json) its record: times, curve, metrics."""
-    from softnerf.eval.evaluate import evaluate
-    from softnerf.train.trainer import Trainer, training_summary
-
-    cfg = method_config(method, plan.base)
+    cfg = row_config(method, plan.base)
     started = _now()
     run.mkdir(parents=True, exist_ok=False)
     cfg.save(run / "config.json")
-    _write_json(run / "dataset.json", {"data": str(Path(data).resolve())})
+    write_json(run / "dataset.json", {"data": str(Path(data).resolve())})
     t0 = time.perf_counter()
     torch.manual_seed(plan.seed)
     trainer = Trainer(cfg, dataset, out=run, device=device, progress=progress)
@@ -452,30 +395,22 @@ def train_method(
     trainer.callbacks.append(recorder)
     recorder.start()
     t1 = time.perf_counter()
-    model = trainer.train()
+    trainer.train()
     train_seconds = time.perf_counter() - t1 - recorder.eval_seconds
-    summary = training_summary(trainer)
-    model.meta["train_error"] = summary
-    level = calibrate_if_possible(model, dataset)  # TRBST: the level of its shape, on train meshes
-    if level is not None:
-        model.meta["occupancy_level"] = level
-    model.save(run / "model.pt")
-    _write_json(run / "summary.json", summary)
+    model = finish_run(trainer, dataset)  # RUN/model.pt, RUN/summary.json, the calibrated level
 
     t2 = time.perf_counter()
-    with denormals_kept():
-        result = evaluate(
-            FlushedQueries(model),
-            dataset,
-            split="test",
-            resolution=plan.final_resolution,
-            out=run / "eval_test",
-            views=plan.final_views,
-            progress=progress,
-            n_points=plan.budget.final_points,
-        )
+    result = evaluate(
+        model,
+        dataset,
+        split="test",
+        resolution=plan.budget.final_resolution,
+        out=run / "eval_test",
+        views=plan.budget.final_views,
+        progress=progress,
+        n_points=plan.budget.final_points,
+    )
     final_seconds = time.perf_counter() - t2
-    metrics_file = run / "eval_test" / "metrics.json"
     failed = sorted(
         (c for c, m in result["per_config"].items() if math.isinf(m.get("accuracy_cm", math.nan))), key=int
     )
@@ -492,13 +427,13 @@ def train_method(
         "step_seconds": round(trainer.elapsed, 3),
         "curve_eval_seconds": round(recorder.eval_seconds + zero_eval, 3),
         "final_eval_seconds": round(final_seconds, 3),
-        "train_error": summary,
+        "train_error": model.meta["train_error"],
         "curve": recorder.points,
-        "metrics": _read_json(metrics_file)["mean"],  # the very numbers of metrics.json
+        "metrics": _read_json(run / "eval_test" / "metrics.json")["mean"],  # the very numbers of the file
         "failed_configs": failed,
-        "occupancy_level": level,
+        "occupancy_level": model.meta.get("occupancy_level"),
     }
-    _write_json(run / "reproduce.json", record)
+    write_json(run / "reproduce.json", record, nonfinite="raise")
     return record
 
 
@@ -508,16 +443,14 @@ def _method_seconds(record: dict[str, Any]) -> float:
 
 
 def _settings(config: dict[str, Any]) -> dict[str, Any]:
-    """A config without what cannot change the result: the CPU thread count, and the other method's
-    section (`trbst` for SoftNeRF, `field` for TRBST)."""
+    """A config without what cannot change the result: the CPU thread count."""
     out = copy.deepcopy(config)
     out.get("train", {}).pop("threads", None)
-    out.pop("trbst" if out.get("method", "softnerf") == "softnerf" else "field", None)
     return out
 
 
 def _reusable(run: Path, method: str, cfg: Config, data: Path) -> dict[str, Any] | None:
-    """The finished record of a method run, if it matches; None if the run must be (re)done."""
+    """The finished record of a row's run, if it matches; None if the run must be (re)done."""
     path = run / "reproduce.json"
     if (
         not path.is_file()
@@ -540,9 +473,9 @@ def _reusable(run: Path, method: str, cfg: Config, data: Path) -> dict[str, Any]
 
 # ---------------------------------------------------------------- outputs
 def write_curves(records: dict[str, dict[str, Any]], out: Path) -> None:
-    """OUT/curves.json ({method: [points]}) and OUT/curves.csv (one row per method and point)."""
+    """OUT/curves.json ({row: [points]}) and OUT/curves.csv (one line per row and point)."""
     curves = {m: r["curve"] for m, r in records.items()}
-    _write_json(out / "curves.json", curves)
+    write_json(out / "curves.json", curves, nonfinite="raise")
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=CURVE_FIELDS, lineterminator="\n")
     writer.writeheader()
@@ -557,10 +490,7 @@ def write_curves(records: dict[str, dict[str, Any]], out: Path) -> None:
 def write_shape_figures(
     records: dict[str, dict[str, Any]], dataset: Any, out: Path, configs: Sequence[int], width: int
 ) -> dict[str, str]:
-    """OUT/shapes_<method>.png for each method: ground truth | prediction | overlay per configuration."""
-    from softnerf.eval.extract import padded_bounds
-    from softnerf.eval.plots import figure_camera, plot_shapes
-
+    """OUT/shapes_<row>.png for each row: ground truth | prediction | overlay per configuration."""
     gts = {c: _load_mesh(dataset.mesh_path(c)) for c in configs}
     corners = np.concatenate([m.bounds for m in gts.values()])
     extent = float(np.max(corners.max(0) - corners.min(0)))
@@ -579,13 +509,11 @@ def write_shape_figures(
 
 
 def _dataset_summary(dataset: Any, data: Path) -> dict[str, Any]:
-    test = dataset.configs("test")
-    train = dataset.configs("train")
     first = dataset.frames[0]
     return {
         "path": str(data),
-        "train_configs": len(train),
-        "test_configs": len(test),
+        "train_configs": len(dataset.configs("train")),
+        "test_configs": len(dataset.configs("test")),
         "train_images": len(dataset.split("train")),
         "views": len(dataset.frames_of(first.config)),
         "width": first.camera.width,
@@ -608,70 +536,57 @@ def _check_dataset(dataset: Any, data: Path) -> list[int]:
     return test
 
 
+def _check_methods(methods: Sequence[str]) -> list[str]:
+    methods = list(methods)
+    if not methods:
+        raise ValueError("methods: give at least one row")
+    unknown = [m for m in methods if m not in ROWS]
+    if unknown:
+        raise ValueError(f"methods: unknown {unknown}; choose from {', '.join(ROWS)}")
+    if len(set(methods)) != len(methods):
+        raise ValueError(f"methods: each row once, got {methods}")
+    return methods
+
+
 def reproduce(
     data: Path | str,
     out: Path | str,
-    budget: BudgetName | Budget = "cpu",
+    budget: str | Budget = "fast",
     methods: Sequence[str] = METHODS,
-    iters: int | None = None,
-    eval_every: int | None = None,
-    eval_configs: int | None = None,
-    resolution: int | None = None,
-    curve_resolution: int | None = None,
-    views: int | None = -1,
-    threads: int | None = None,
     device: str = "auto",
     seed: int = 0,
     resume: bool = False,
     progress: bool = True,
     command: str | None = None,
 ) -> dict[str, Any]:
-    """Train the Table II methods on one dataset with one budget, evaluate them, write the report.
+    """Train the Table II rows on one dataset with one budget, evaluate them, write the report.
 
     Args:
         data: a simulated dataset folder (test split with ground-truth meshes).
         out: the output folder (see the module docstring); must be new or empty unless `resume`.
-        budget: "tiny", "cpu", "paper" (see `BUDGETS`) or a `Budget`.
-        methods: rows of Table II to run, from `METHODS`.
-        iters: iterations per method (default: the budget's); the schedule is scaled to it.
-        eval_every: iterations between curve evaluations (default: the budget's).
-        eval_configs: test configurations of the curve evaluations (default: the budget's).
-        resolution: marching-cubes resolution of the final evaluation (default: the budget's).
-        curve_resolution: marching-cubes resolution of the curve evaluations (default: the budget's).
-        views: views per test configuration for the mask metrics; None: all; -1: the budget's.
-        threads: torch CPU threads (default: the budget's; 0: all cores).
+        budget: "tiny", "fast", "paper" (see `BUDGETS`) or a `Budget` (e.g. one of them with
+            `dataclasses.replace(BUDGETS["fast"], iters=90)`).
+        methods: rows of Table II to run, from `ROWS`.
         device: "auto", "cpu" or "cuda".
-        seed: seed of every method's initialisation and data order.
-        resume: reuse the methods already finished in `out` (same settings required) and redo the rest.
+        seed: seed of every row's initialisation and data order.
+        resume: reuse the rows already finished in `out` (same settings required) and redo the rest.
         progress: progress bars.
         command: the command line to record (default: this process's).
 
     Returns:
         The contents of OUT/results.json: {"command", "machine", "dataset", "budget", "methods":
-        {method: record}, "figures", ...}; each record's "metrics" are its eval_test/metrics.json means.
+        {row: record}, "figures", ...}; each record's "metrics" are its eval_test/metrics.json means.
 
     Raises:
         FileNotFoundError: no dataset at `data`.
         FileExistsError: `out` holds files and `resume` is off.
-        ValueError: bad budget, methods or dataset (no test split or no ground-truth meshes).
+        ValueError: bad budget, rows or dataset (no test split or no ground-truth meshes).
     """
-    from softnerf.data import load_dataset
-    from softnerf.eval.plots import plot_convergence
-
     t_start = time.perf_counter()
     started = _now()
     data, out = Path(data), Path(out)
-    methods = list(methods)
-    if not methods:
-        raise ValueError("methods: give at least one method")
-    unknown = [m for m in methods if m not in METHODS]
-    if unknown:
-        raise ValueError(f"methods: unknown {unknown}; choose from {', '.join(METHODS)}")
-    if len(set(methods)) != len(methods):
-        raise ValueError(f"methods: each method once, got {methods}")
-    plan = make_plan(
-        budget, iters, eval_every, eval_configs, resolution, curve_resolution, views, threads, seed
-    )
+    methods = _check_methods(methods)
+    plan = make_plan(budget, seed)
     if not (data / "transforms.json").is_file():
         raise FileNotFoundError(f"{data}: no dataset here (transforms.json not found)")
     if out.exists() and not out.is_dir():
@@ -687,13 +602,13 @@ def reproduce(
 
     threads_before = torch.get_num_threads()
     machine = machine_info(dev)  # before training: the load average is the one the run starts with
-    machine["torch_threads"] = plan.threads if plan.threads > 0 else threads_before
+    machine["torch_threads"] = plan.budget.threads if plan.budget.threads > 0 else threads_before
     records: dict[str, dict[str, Any]] = {}
     reused = []
     try:
         for method in methods:
             run = out / "runs" / method
-            record = _reusable(run, method, method_config(method, plan.base), data) if resume else None
+            record = _reusable(run, method, row_config(method, plan.base), data) if resume else None
             if record is not None:
                 reused.append(method)
                 log.warning("reproduce: reusing the finished %s run in %s", method, run)
@@ -714,6 +629,7 @@ def reproduce(
         out / "fig4_convergence.png",
         labels={m: label(m) for m in records},
         title=f"Fig. 4 on our trunk: test configurations {curve_configs}, budget {plan.budget.name}",
+        colors=ROW_COLORS,
     )
     shapes = write_shape_figures(records, dataset, out, figure_configs, plan.budget.figure_width)
     reused_time = sum(_method_seconds(records[m]) for m in reused)
@@ -732,11 +648,12 @@ def reproduce(
         "budget": plan.to_dict(),
         "trbst_occupancy_threshold": plan.base.trbst.occupancy_threshold,
         "curve_configs": curve_configs,
+        "curve_calibration": {"configs": CURVE_CONFIGS, "points": CURVE_POINTS},
         "figure_configs": figure_configs,
         "methods": records,
         "figures": {"convergence": "fig4_convergence.png", "shapes": shapes},
     }
-    _write_json(out / "results.json", results)
+    write_json(out / "results.json", results, nonfinite="raise")
     write_report(results, out)
     return results
 
@@ -754,15 +671,18 @@ def report_from_folder(out: Path | str) -> Path:
 
 __all__ = [
     "BUDGETS",
+    "CURVE_CONFIGS",
+    "CURVE_POINTS",
     "METHODS",
+    "ROWS",
     "Budget",
     "CurveRecorder",
     "Plan",
+    "get_budget",
     "make_plan",
-    "method_config",
-    "pick_evenly",
     "report_from_folder",
     "reproduce",
+    "row_config",
     "scale_schedule",
     "train_method",
 ]

@@ -1,0 +1,1 @@
+"""Experiments: drivers that combine the library's stages (the Table II reproduction, the demo)."""
