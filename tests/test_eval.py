@@ -5,8 +5,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import sys
-import types
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -437,12 +435,9 @@ def test_commands_evaluate_and_mesh(tmp_path, monkeypatch):
     run.mkdir()
     (tmp_path / "data").mkdir()
     ds = make_dataset(tmp_path / "data")
-    # Stand-ins for softnerf.model / softnerf.data, so this test needs only the eval stage.
-    fake_model, fake_data = types.ModuleType("softnerf.model"), types.ModuleType("softnerf.data")
-    fake_model.SelfModel = FakeSelfModel
-    fake_data.load_dataset = lambda root: ds
-    monkeypatch.setitem(sys.modules, "softnerf.model", fake_model)
-    monkeypatch.setitem(sys.modules, "softnerf.data", fake_data)
+    # Stand-ins for the model and the dataset reader, so this test needs only the eval stage.
+    monkeypatch.setattr(commands, "SelfModel", FakeSelfModel)
+    monkeypatch.setattr(commands, "load_dataset", lambda root: ds)
 
     commands.evaluate(run, tmp_path / "data", resolution=48, views=1, device="cpu")
     doc = json.loads((run / "eval_test" / "metrics.json").read_text())
