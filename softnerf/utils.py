@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -88,17 +89,28 @@ def denormals_flushed() -> bool:
 
 
 @contextmanager
-def keep_denormals() -> Iterator[None]:
-    """IEEE denormals inside the block, the previous mode after: scipy's cKDTree (the 3D metrics)
-    segfaults on the meshes' point samples while denormals are flushed."""
-    flushed = denormals_flushed()
-    if flushed:
-        torch.set_flush_denormal(False)
+def denormal_mode(flush: bool) -> Iterator[None]:
+    """Denormals flushed to zero (`flush`) or kept as IEEE numbers inside the block, the previous mode
+    after."""
+    before = denormals_flushed()
+    if before != flush:
+        torch.set_flush_denormal(flush)
     try:
         yield
     finally:
-        if flushed:
-            torch.set_flush_denormal(True)
+        if before != flush:
+            torch.set_flush_denormal(before)
+
+
+def keep_denormals() -> contextlib.AbstractContextManager[None]:
+    """IEEE denormals inside the block: scipy's cKDTree (the 3D metrics) segfaults on the meshes'
+    point samples while denormals are flushed."""
+    return denormal_mode(False)
+
+
+def flush_denormals() -> contextlib.AbstractContextManager[None]:
+    """Denormals flushed inside the block: a field's forward pass on the CPU is up to 2.5x faster."""
+    return denormal_mode(True)
 
 
 def pick_evenly(items: Iterable[int], n: int) -> list[int]:

@@ -6,6 +6,7 @@ import torch
 
 from softnerf.config import HashGridConfig, tiny
 from softnerf.model import HashGrid, SelfModel
+from softnerf.render.rays import pixel_rays
 
 BOX = np.array([[-0.05, -0.2, -0.2], [0.25, 0.2, 0.2]])
 RANGE = np.array([[0.15, 0.2]] * 4)
@@ -118,34 +119,59 @@ def test_save_load_roundtrip(tmp_path):
         SelfModel.load(tmp_path / "empty_run_dir_missing")
 
 
-def test_mask_only_render_matches_full_render_and_the_sphere_silhouette():
+def _sphere_camera(n: int = 32, d: float = 0.6, f: float = 40.0):
     from softnerf.data.cameras import Camera
 
+    c2w = np.eye(4)
+    c2w[:3, 3] = BOX.mean(axis=0) + [0.0, 0.0, d]  # looks along -z at the centre
+    return Camera(c2w=c2w, fx=f, fy=f, cx=n / 2, cy=n / 2, width=n, height=n)
+
+
+def test_inference_render_matches_the_training_renderer_and_the_sphere_silhouette():
     model = SelfModel.create(tiny(), BOX, RANGE, device="cpu")
     with torch.no_grad():
         model.net.field.variance.fill_(0.6)  # a sharp surface: s = exp(6)
     cables = RANGE.mean(axis=1)
-    center = BOX.mean(axis=0)
     scale = (BOX[1] - BOX[0]).max() / 2
-    d, f, n = 0.6, 40.0, 32
-    c2w = np.eye(4)
-    c2w[:3, 3] = center + [0.0, 0.0, d]  # looks along -z at the centre
-    cam = Camera(c2w=c2w, fx=f, fy=f, cx=n / 2, cy=n / 2, width=n, height=n)
+    n, d, f = 32, 0.6, 40.0
+    cam = _sphere_camera(n, d, f)
     full = model.render(cam, cables)
     cheap = model.render(cam, cables, with_rgb=False)
     assert "rgb" not in cheap and cheap["mask"].shape == (n, n)
-    assert np.abs(full["mask"] - cheap["mask"]).mean() < 0.03
+    np.testing.assert_allclose(full["mask"], cheap["mask"], atol=1e-6)
+    # the NeuS training renderer (gradients, cosine estimate at the section midpoints) on the same rays
+    rows, cols = np.mgrid[0:n, 0:n]
+    pix = torch.tensor(np.stack([cols.ravel(), rows.ravel()], -1))
+    o, dirs = pixel_rays(torch.tensor(cam.c2w, dtype=torch.float32).expand(n * n, 4, 4),
+                         torch.tensor([f, f, n / 2, n / 2]).expand(n * n, 4), pix)  # fmt: skip
+    f_k = model.net.kinematic_features(torch.tensor(cables, dtype=torch.float32)[None])
+    ref = model.net.render_rays(o, dirs, f_k.expand(n * n, -1).detach(), training=False)
+    assert np.abs(full["mask"].ravel() - ref.mask.detach().clamp(0, 1).numpy()).mean() < 0.03
+    assert np.abs(full["rgb"].reshape(-1, 3) - ref.rgb.detach().numpy()).mean() < 0.03
     # an exact sphere of radius 0.5 (normalised) in place of the field: the analytic silhouette, a disc
-    # of angular radius asin(r / d) around the principal point, and the depth of its near side
+    # of angular radius asin(r / d) around the principal point, and the depth of its near side; with
+    # and without the per-cable bound (which must only skip empty space)
     model.net.field.sdf = lambda x, f_k: x.norm(dim=-1) - 0.5
     r = 0.5 * scale
-    mask, depth = (model.render(cam, cables, with_rgb=False)[k] for k in ("mask", "depth"))
-    rows, cols = np.mgrid[0:n, 0:n] + 0.5
     radius_px = f * np.tan(np.arcsin(r / d))
-    dist = np.hypot(cols - n / 2, rows - n / 2)
-    assert (mask[dist < radius_px - 1.0] > 0.95).all()
-    assert (mask[dist > radius_px + 1.0] < 0.05).all()
-    assert abs(depth[n // 2, n // 2] - (d - r)) < 0.05 * r
+    dist = np.hypot(cols + 0.5 - n / 2, rows + 0.5 - n / 2)
+    pixels = torch.tensor(np.stack([cols.ravel(), rows.ravel()], -1))
+    for bound in (False, True):
+        out = model.render_pixels(cam, torch.tensor(cables), pixels, with_rgb=False, bound=bound)
+        mask, depth = out["mask"].reshape(n, n).numpy(), out["depth"].reshape(n, n).numpy()
+        assert (mask[dist < radius_px - 1.0] > 0.95).all()
+        assert (mask[dist > radius_px + 1.0] < 0.05).all()
+        assert abs(depth[n // 2, n // 2] - (d - r)) < 0.05 * r
+    bound = model.net.surface_bound(f_k)
+    assert torch.all(bound[0] < -0.5) and torch.all(bound[1] > 0.5)  # holds the sphere
+    assert torch.all(bound[0] > -0.5 - 0.3) and torch.all(bound[1] < 0.5 + 0.3)  # and not much more
+    # a field with no surface: an empty bound, every ray misses, nothing is evaluated along it
+    model.net.field.sdf = lambda x, f_k: torch.ones_like(x[:, 0])
+    assert bool((model.net.surface_bound(f_k)[0] > model.net.surface_bound(f_k)[1]).all())
+    empty = model.render_pixels(cam, torch.tensor(cables), pixels, with_rgb=True, bound=True)
+    assert float(empty["mask"].abs().max()) == 0.0
+    background = torch.sigmoid(model.net.background).detach()
+    assert torch.allclose(empty["rgb"], background.expand(n * n, 3))
 
 
 # ---------------------------------------------------------------- the optional tinycudann grid

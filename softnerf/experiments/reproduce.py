@@ -313,7 +313,7 @@ class CurveRecorder:
     def calibrate(self, model: Any) -> dict[str, Any] | None:
         """Calibrate the model's surface level when its method has one to calibrate and the training
         split has ground-truth meshes; None otherwise."""
-        if not model.net.calibrates_surface:
+        if not model.calibrates_surface:
             return None
         if self.calibration_points is None:
             if not configs_with_meshes(self.dataset):

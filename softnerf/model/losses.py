@@ -1,4 +1,5 @@
-"""Losses of Sec. II-D: colour (Eq. 3), Eikonal (Eq. 7), mask (Eq. 8), their sum (Eq. 9)."""
+"""SoftNeRF's losses of Sec. II-D: colour (Eq. 3), Eikonal (Eq. 7), mask (Eq. 8); the trainer sums them
+(Eq. 9). TRBST's silhouette loss is in `softnerf.model.methods.trbst`."""
 
 from __future__ import annotations
 
@@ -23,22 +24,6 @@ def eikonal_loss(gradients: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:
 def mask_loss(accumulated: torch.Tensor, mask_gt: torch.Tensor) -> torch.Tensor:
     """Eq. 8: BCE between the accumulated weight O_hat = sum_i T_i alpha_i and the input mask."""
     return F.binary_cross_entropy(accumulated.clamp(1e-3, 1.0 - 1e-3), mask_gt)
-
-
-def silhouette_loss(pixel: torch.Tensor, mask_gt: torch.Tensor, kind: str = "mse") -> torch.Tensor:
-    """TRBST's loss on its (unbounded, no transmittance) pixel sum: MSE, or BCE on the pixel clamped to
-    (eps, 1 - eps). The clamp passes the gradient through where it must act: below eps always (a robot
-    ray that renders nothing is pushed up), above 1 - eps on background rays only (pushed down); a robot
-    ray that sums above 1 is left alone, so robot rays do not grow without bound."""
-    if kind == "mse":
-        return ((pixel - mask_gt) ** 2).mean()
-    if kind != "bce":
-        raise ValueError(f"trbst.mask_loss: expected 'mse' or 'bce', got {kind!r}")
-    eps = 1e-3
-    low = pixel - (pixel - pixel.clamp_min(eps)).detach()
-    high_pass = low - (low - low.clamp_max(1.0 - eps)).detach()
-    p = torch.where(mask_gt > 0.5, low.clamp_max(1.0 - eps), high_pass)
-    return F.binary_cross_entropy(p, mask_gt)
 
 
 def psnr(rgb: torch.Tensor, rgb_gt: torch.Tensor) -> float:

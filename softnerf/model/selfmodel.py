@@ -20,7 +20,7 @@ from softnerf.model.encoders import check_grid_device
 from softnerf.model.methods import SelfModelNet, make_network
 from softnerf.render.mesh import extract_mesh
 from softnerf.render.rays import pixel_rays
-from softnerf.utils import atomic_write, resolve_device
+from softnerf.utils import atomic_write, flush_denormals, resolve_device
 
 FORMAT = "softnerf-model/1"
 
@@ -60,6 +60,10 @@ class SelfModel:
             "meta": self.meta,
             "state_dict": {k: v.detach().cpu() for k, v in self.net.state_dict().items()},
         }
+
+    def copy(self, device: str | torch.device | None = None) -> SelfModel:
+        """An independent copy of the model (weights, config, metadata), on `device` (default: its own)."""
+        return SelfModel.from_checkpoint(self.checkpoint(), self.device if device is None else device, "copy")
 
     def save(self, path: str | Path) -> None:
         """Write the model to a .pt file atomically."""
@@ -153,7 +157,7 @@ class SelfModel:
             raise ValueError(f"points: expected (P, 3), got {tuple(p.shape)}")
         c, single = self._cables(cable_lengths)
         needs_grad = torch.is_grad_enabled() and (p.requires_grad or c.requires_grad)
-        with torch.set_grad_enabled(needs_grad):
+        with torch.set_grad_enabled(needs_grad), flush_denormals():
             f_k = self.net.kinematic_features(c)
             P = p.shape[0]
             rows = []
@@ -176,7 +180,7 @@ class SelfModel:
         c, single = self._cables(cable_lengths)
         if not single and c.shape[0] != 1:
             raise ValueError("mesh: one set of cable lengths at a time")
-        with torch.no_grad():
+        with torch.no_grad(), flush_denormals():
             f_k = self.net.kinematic_features(c)
 
             def sdf_fn(x: torch.Tensor) -> torch.Tensor:
@@ -189,18 +193,23 @@ class SelfModel:
                 device=self.device,
             )
 
+    @property
+    def calibrates_surface(self) -> bool:
+        """Whether the method's surface level is chosen on data (`calibrate_surface`), not fixed."""
+        return self.net.calibrates_surface
+
     def calibrate_surface(self, samples: LabelledPoints) -> dict[str, Any] | None:
         """Choose the surface level of a method whose level is not fixed by construction (TRBST) on
         labelled points (`softnerf.data.labelled`), and keep it. Returns {"level", "iou", "configs"},
         or None (and nothing changed) for a method with a fixed level (SoftNeRF: SDF = 0)."""
-        if not self.net.calibrates_surface:
+        if not self.calibrates_surface:
             return None
         values = self.net.calibration_values(samples, self.sdf)
         found = self.net.calibrate_surface(values, samples.inside)
         return None if found is None else {**found, "configs": samples.configs}
 
     def render(
-        self, camera: Any, cable_lengths: Any, chunk: int = 4096, with_rgb: bool = True
+        self, camera: Any, cable_lengths: Any, chunk: int = 8192, with_rgb: bool = True
     ) -> dict[str, np.ndarray]:
         """Render a camera (`softnerf.data.Camera`: c2w OpenGL, fx, fy, cx, cy, width, height) for one
         set of cable lengths -> {"rgb": (H, W, 3), "mask": (H, W), "depth": (H, W)} in [0, 1] / metres."""
@@ -216,32 +225,29 @@ class SelfModel:
         camera: Any,
         cable_lengths: torch.Tensor,
         pixels: torch.Tensor,
-        chunk: int = 4096,
+        chunk: int = 8192,
         with_rgb: bool = True,
+        bound: bool | None = None,
     ) -> dict[str, torch.Tensor]:
-        """Render the given pixels (N, 2) = (column, row), possibly fractional. `with_rgb=False` renders
-        mask and depth only (no colour, no SDF gradients; 1.2-1.4x faster with the `fast` preset, whose
-        SDF-only sample search dominates) and returns no "rgb"."""
+        """Render the given pixels (N, 2) = (column, row), possibly fractional, without gradients:
+        {"rgb" (when `with_rgb`), "mask", "depth"}. `bound`: first bound the surface for these cables
+        on a coarse grid (`SelfModelNet.surface_bound`) so that rays missing it cost nothing; default:
+        for 4096 pixels or more, where it pays for its grid."""
         dev = self.device
         c2w = torch.tensor(np.array(camera.c2w), dtype=torch.float32, device=dev)
         K = torch.tensor([camera.fx, camera.fy, camera.cx, camera.cy], dtype=torch.float32, device=dev)
         n = pixels.shape[0]
-        with torch.no_grad():
+        keys = ("rgb", "mask", "depth") if with_rgb else ("mask", "depth")
+        outs: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
+        with torch.no_grad(), flush_denormals():
             f_k = self.net.kinematic_features(
                 torch.as_tensor(cable_lengths, device=dev).float().reshape(1, -1)
             )
-            keys = ("rgb", "mask", "depth") if with_rgb else ("mask", "depth")
-            outs: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
+            box = self.net.surface_bound(f_k) if (n >= 4096 if bound is None else bound) else None
             for i in range(0, n, chunk):
                 px = pixels[i : i + chunk].to(dev)
                 o, d = pixel_rays(c2w.expand(px.shape[0], 4, 4), K.expand(px.shape[0], 4), px)
-                if not with_rgb:
-                    mask, depth = self.net.render_mask(o, d, f_k)
-                    outs["mask"].append(mask)
-                    outs["depth"].append(depth)
-                    continue
-                r = self.net.render_rays(o, d, f_k.expand(px.shape[0], -1), training=False)
-                outs["rgb"].append(r.rgb)
-                outs["mask"].append(r.mask.clamp(0.0, 1.0))
-                outs["depth"].append(r.depth * self.net.norm.scale)
+                out = self.net.render_inference(o, d, f_k, with_rgb=with_rgb, bound=box)
+                for k in keys:
+                    outs[k].append(out[k])
         return {k: torch.cat(v, dim=0) for k, v in outs.items()}

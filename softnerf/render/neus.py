@@ -91,6 +91,49 @@ def up_sample(
     return sample_pdf(z, weights, n, deterministic)
 
 
+def _hierarchical_steps(
+    sdf_at: Callable[[torch.Tensor], torch.Tensor],
+    rays_o: torch.Tensor,
+    rays_d: torch.Tensor,
+    z: torch.Tensor,
+    cfg: RenderConfig,
+    deterministic: bool,
+    last_sdf: bool,
+) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    """The `up_sample_steps` NeuS steps at inv_s = 64 * 2^i from the distances z (R, n): returns the
+    sorted distances and their SDF (the last step's included only when `last_sdf`) and each step's new
+    distances."""
+    sdf = sdf_at(z)
+    steps = cfg.up_sample_steps if cfg.n_importance > 0 else 0
+    per_step = cfg.n_importance // max(steps, 1)
+    new = []
+    for i in range(steps):
+        n_new = per_step if i < steps - 1 else cfg.n_importance - per_step * i
+        z_new = up_sample(rays_o, rays_d, z, sdf, n_new, 64.0 * 2**i, deterministic=deterministic)
+        new.append(z_new)
+        if i == steps - 1 and not last_sdf:
+            break  # the last step's SDF values are not needed
+        z, order = torch.sort(torch.cat([z, z_new], dim=-1), dim=-1)
+        sdf = torch.cat([sdf, sdf_at(z_new)], dim=-1).gather(-1, order)
+    return z, sdf, new
+
+
+def _sdf_along(sdf_fn: SDFFn, rays_o: torch.Tensor, rays_d: torch.Tensor):
+    """z (R, k) -> the SDF (R, k) at those distances along the rays."""
+    ray_index = torch.arange(rays_o.shape[0], device=rays_o.device)
+
+    def sdf_at(z: torch.Tensor) -> torch.Tensor:
+        pts = rays_o[:, None, :] + rays_d[:, None, :] * z[..., None]
+        return sdf_fn(pts.reshape(-1, 3), ray_index.repeat_interleave(z.shape[1])).reshape(z.shape[0], -1)
+
+    return sdf_at
+
+
+def _uniform(near: torch.Tensor, far: torch.Tensor, n: int) -> torch.Tensor:
+    t = torch.linspace(0.0, 1.0, n, device=near.device)
+    return near[:, None] + (far - near)[:, None] * t[None, :]
+
+
 def sample_along_rays(
     sdf_fn: SDFFn,
     rays_o: torch.Tensor,
@@ -107,8 +150,7 @@ def sample_along_rays(
     `n_uniform_render` of them (evenly strided; None = all, as in NeuS) plus all importance samples, so a
     dense, cheap search does not make the expensive differentiable pass longer."""
     R, n = rays_o.shape[0], cfg.n_uniform
-    t = torch.linspace(0.0, 1.0, n, device=rays_o.device)
-    z = near[:, None] + (far - near)[:, None] * t[None, :]
+    z = _uniform(near, far, n)
     if training and cfg.perturb:
         step = (far - near)[:, None] / (n - 1)
         z = z + (torch.rand(R, n, device=rays_o.device) - 0.5) * step
@@ -116,26 +158,39 @@ def sample_along_rays(
     if cfg.n_importance <= 0 or cfg.up_sample_steps <= 0:
         return z
     z_uniform = z
-    ray_index = torch.arange(R, device=rays_o.device)
     with torch.no_grad():
-        pts = rays_o[:, None, :] + rays_d[:, None, :] * z[..., None]
-        sdf = sdf_fn(pts.reshape(-1, 3), ray_index.repeat_interleave(z.shape[1])).reshape(R, -1)
-        per_step = cfg.n_importance // cfg.up_sample_steps
-        new = []
-        for i in range(cfg.up_sample_steps):
-            n_new = per_step if i < cfg.up_sample_steps - 1 else cfg.n_importance - per_step * i
-            z_new = up_sample(rays_o, rays_d, z, sdf, n_new, 64.0 * 2**i, deterministic=not training)
-            new.append(z_new)
-            if i == cfg.up_sample_steps - 1:
-                break  # the last step's SDF values are not needed here
-            pts = rays_o[:, None, :] + rays_d[:, None, :] * z_new[..., None]
-            sdf_new = sdf_fn(pts.reshape(-1, 3), ray_index.repeat_interleave(n_new)).reshape(R, -1)
-            z, order = torch.sort(torch.cat([z, z_new], dim=-1), dim=-1)
-            sdf = torch.cat([sdf, sdf_new], dim=-1).gather(-1, order)
+        _, _, new = _hierarchical_steps(
+            _sdf_along(sdf_fn, rays_o, rays_d), rays_o, rays_d, z, cfg, not training, last_sdf=False
+        )
     keep = cfg.n_uniform_render
     if keep is not None and keep < n:
         z_uniform = z_uniform[:, torch.linspace(0, n - 1, keep, device=z.device).round().long()]
     return torch.sort(torch.cat([z_uniform, *new], dim=-1), dim=-1).values
+
+
+@torch.no_grad()
+def search_samples(
+    sdf_fn: SDFFn,
+    rays_o: torch.Tensor,
+    rays_d: torch.Tensor,
+    near: torch.Tensor,
+    far: torch.Tensor,
+    cfg: RenderConfig,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inference: the Q uniform distances plus the Q importance distances of the NeuS steps (as
+    `sample_along_rays` without jitter), all kept and sorted, with the SDF at each. Every value the
+    search computes is used, so a render needs no second pass over the samples."""
+    z = _uniform(near, far, cfg.n_uniform)
+    z, sdf, _ = _hierarchical_steps(
+        _sdf_along(sdf_fn, rays_o, rays_d), rays_o, rays_d, z, cfg, deterministic=True, last_sdf=True
+    )
+    return z, sdf
+
+
+def section_weights(sdf: torch.Tensor, inv_s: torch.Tensor | float) -> torch.Tensor:
+    """w_i = T_i alpha_i of the sections between consecutive samples, alpha from the SDF at each
+    section's two ends (Eq. 6, 2): no gradient of the SDF is needed."""
+    return transmittance_weights(section_alpha(sdf[:, :-1], sdf[:, 1:], inv_s))
 
 
 def render_neus(

@@ -399,7 +399,7 @@ def finish_run(trainer: Trainer, dataset: Any) -> SelfModel:
     model, out = trainer.model, trainer.out
     summary = training_summary(trainer)
     model.meta["train_error"] = summary
-    if model.net.calibrates_surface and configs_with_meshes(dataset, "train"):
+    if model.calibrates_surface and configs_with_meshes(dataset, "train"):
         level = model.calibrate_surface(labelled_points(dataset, model.scene_box, "train"))
         model.meta["occupancy_level"] = level
         print(

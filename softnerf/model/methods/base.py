@@ -61,12 +61,33 @@ class SelfModelNet(nn.Module):
         """Render rays (metres, world frame); f_k: (R, K) kinematic features per ray."""
         raise NotImplementedError
 
+    def render_inference(
+        self,
+        rays_o: torch.Tensor,
+        rays_d: torch.Tensor,
+        f_k: torch.Tensor,
+        with_rgb: bool = True,
+        bound: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Inference render of rays (metres, world frame), no gradients: {"mask" (R,) in [0, 1],
+        "depth" (R,) metres (0 where the ray misses), and "rgb" (R, 3) when `with_rgb`}. f_k: (R, K) or
+        (1, K). `bound`: a (2, 3) box in the normalised frame outside which the field is known to be
+        empty for these cables (`surface_bound`); rays that miss it cost nothing."""
+        raise NotImplementedError
+
+    def surface_bound(self, f_k: torch.Tensor) -> torch.Tensor | None:
+        """A (2, 3) normalised box holding every visible part of the surface for one set of cables
+        (f_k (1, K)), or None when the method cannot bound it (render the whole scene box)."""
+        return None
+
+    @torch.no_grad()
     def render_mask(
         self, rays_o: torch.Tensor, rays_d: torch.Tensor, f_k: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Mask (R,) in [0, 1] and depth (R,) in metres of rays, no colour, no gradients; f_k (R, K)
         or (1, K). Used by the error maps, evaluation and damage detection."""
-        raise NotImplementedError
+        out = self.render_inference(rays_o, rays_d, f_k, with_rgb=False)
+        return out["mask"], out["depth"]
 
     def losses(self, out: RenderOutput, batch: dict[str, torch.Tensor], train: TrainConfig) -> Losses:
         """The weighted loss terms of one training step."""
@@ -125,11 +146,15 @@ class SelfModelNet(nn.Module):
         out = self.sdf_normalized(xs, fk).reshape(B, P)
         return out * self.norm.scale if self.sdf_is_metric else out
 
+    def render_box(self, box_margin: float) -> torch.Tensor:
+        """The scene box grown by `box_margin` of its size per side, normalised: where rays are sampled."""
+        box = self.norm.box_normalized()
+        margin = (box[1] - box[0]) * box_margin
+        return torch.stack([box[0] - margin, box[1] + margin])
+
     def near_far(
         self, o: torch.Tensor, d: torch.Tensor, box_margin: float
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Near/far of normalised rays in the scene box grown by `box_margin` of its size per side."""
-        box = self.norm.box_normalized()
-        margin = (box[1] - box[0]) * box_margin
-        near, far, _ = box_near_far(o, d, torch.stack([box[0] - margin, box[1] + margin]))
+        near, far, _ = box_near_far(o, d, self.render_box(box_margin))
         return near, far

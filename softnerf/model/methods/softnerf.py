@@ -14,9 +14,13 @@ from softnerf.render.neus import (
     RenderOutput,
     render_neus,
     sample_along_rays,
-    section_alpha,
-    transmittance_weights,
+    search_samples,
+    section_weights,
 )
+from softnerf.render.rays import box_near_far
+
+# sections whose weight is below this are left out of the colour sum at inference (invisible)
+VISIBLE_WEIGHT = 1e-4
 
 
 class SoftNeRF(SelfModelNet):
@@ -82,27 +86,68 @@ class SoftNeRF(SelfModelNet):
         )  # fmt: skip
 
     @torch.no_grad()
-    def render_mask(
-        self, rays_o: torch.Tensor, rays_d: torch.Tensor, f_k: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The accumulated weight (Eq. 1, 6) on the SDF at the section ends of the hierarchical samples."""
-        fk = f_k.expand(rays_o.shape[0], -1)
+    def render_inference(
+        self,
+        rays_o: torch.Tensor,
+        rays_d: torch.Tensor,
+        f_k: torch.Tensor,
+        with_rgb: bool = True,
+        bound: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Eq. 1, 2, 6 on the SDF at the ends of the sections between the search's samples (uniform and
+        importance, `search_samples`), so no SDF gradient is needed; the colour decoder runs only at
+        the midpoints of sections with a visible weight."""
+        R, field = rays_o.shape[0], self.field
+        fk = f_k.expand(R, -1)
         o = self.norm.points(rays_o)
-        near, far = self.near_far(o, rays_d, self.cfg.render.box_margin)
-        field = self.field
+        box = self.render_box(self.cfg.render.box_margin) if bound is None else bound
+        near, far, hit = box_near_far(o, rays_d, box)
+        hit &= bool((box[0] <= box[1]).all())  # an empty bound: no surface for these cables
+        background = torch.sigmoid(self.background)
+        mask = torch.zeros(R, device=o.device)
+        depth = torch.zeros(R, device=o.device)
+        rgb = background.expand(R, 3).clone() if with_rgb else None
+        rays = hit.nonzero()[:, 0]
+        if rays.numel():
+            oh, dh, fh = o[rays], rays_d[rays], fk[rays]
+            z, sdf = search_samples(
+                lambda x, i: field.sdf(x, fh[i]), oh, dh, near[rays], far[rays], self.cfg.render
+            )
+            weights = section_weights(sdf, field.inv_s())
+            acc = weights.sum(dim=-1)
+            mid = 0.5 * (z[:, :-1] + z[:, 1:])
+            mask[rays] = acc.clamp(0.0, 1.0)
+            depth[rays] = (weights * mid).sum(dim=-1) / acc.clamp_min(1e-6) * self.norm.scale
+            if rgb is not None:
+                color = torch.zeros(rays.numel(), 3, device=o.device)
+                r, s = (weights > VISIBLE_WEIGHT).nonzero(as_tuple=True)
+                if r.numel():
+                    pts = oh[r] + dh[r] * mid[r, s, None]
+                    _, h = field.sdf_and_features(pts, fh[r])
+                    color.index_add_(0, r, weights[r, s, None] * field.color(pts, dh[r], h))
+                rgb[rays] = color + (1.0 - acc)[:, None] * background
+        out = {"mask": mask, "depth": depth}
+        if rgb is not None:
+            out["rgb"] = rgb
+        return out
 
-        def sdf_fn(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-            return field.sdf(x, fk[idx])
-
-        z = sample_along_rays(sdf_fn, o, rays_d, near, far, self.cfg.render, training=False)
-        R, S = z.shape
-        pts = o[:, None, :] + rays_d[:, None, :] * z[..., None]
-        sdf = sdf_fn(pts.reshape(-1, 3), torch.arange(R, device=o.device).repeat_interleave(S)).reshape(R, S)
-        weights = transmittance_weights(section_alpha(sdf[:, :-1], sdf[:, 1:], field.inv_s()))
-        mask = weights.sum(dim=-1)
-        mid = 0.5 * (z[:, :-1] + z[:, 1:])
-        depth = (weights * mid).sum(dim=-1) / mask.clamp_min(1e-6)
-        return mask.clamp(0, 1), depth * self.norm.scale
+    @torch.no_grad()
+    def surface_bound(self, f_k: torch.Tensor, resolution: int = 24) -> torch.Tensor:
+        """The box of the cells of a `resolution`^3 grid over the render box whose centre lies within
+        one cell diagonal of the surface, or inside, or within the reach of the renderer's blur
+        (8 / inv_s, where the section opacity has faded to ~3e-4), grown by one cell. An empty box
+        (min > max) where the field is positive everywhere."""
+        box = self.render_box(self.cfg.render.box_margin)
+        cell = (box[1] - box[0]) / resolution
+        axes = [box[0, i] + cell[i] * (torch.arange(resolution, device=box.device) + 0.5) for i in range(3)]
+        centres = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
+        sdf = self.field.sdf(centres, f_k.expand(centres.shape[0], -1))
+        reach = torch.maximum(cell.norm(), 8.0 / self.field.inv_s())
+        near = centres[sdf < reach]
+        if near.shape[0] == 0:
+            return torch.stack([box[1], box[0]])
+        return torch.stack([torch.maximum(near.min(0).values - cell, box[0]),
+                            torch.minimum(near.max(0).values + cell, box[1])])  # fmt: skip
 
     def losses(self, out: RenderOutput, batch: dict[str, torch.Tensor], train: TrainConfig) -> Losses:
         weight = batch["mask"] if train.color_loss_in_mask_only else None

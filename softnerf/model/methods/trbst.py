@@ -135,11 +135,20 @@ class TRBST(SelfModelNet):
         )  # fmt: skip
 
     @torch.no_grad()
-    def render_mask(
-        self, rays_o: torch.Tensor, rays_d: torch.Tensor, f_k: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def render_inference(
+        self,
+        rays_o: torch.Tensor,
+        rays_d: torch.Tensor,
+        f_k: torch.Tensor,
+        with_rgb: bool = True,
+        bound: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """The silhouette value as mask and grey image (TRBST has no colour); `bound` is not used."""
         out = self.render_rays(rays_o, rays_d, f_k.expand(rays_o.shape[0], -1), training=False)
-        return out.mask.clamp(0, 1), out.depth * self.norm.scale
+        result = {"mask": out.mask.clamp(0, 1), "depth": out.depth * self.norm.scale}
+        if with_rgb:
+            result["rgb"] = out.rgb
+        return result
 
     def losses(self, out: RenderOutput, batch: dict[str, torch.Tensor], train: TrainConfig) -> Losses:
         return {"mask": (1.0, silhouette_loss(out.mask, batch["mask"], self.cfg.trbst.mask_loss))}

@@ -233,7 +233,7 @@ def recover(
         )
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    work = type(model).from_checkpoint(model.checkpoint(), device=device, source="recover")
+    work = model.copy(device)
     data = commands_in_model_space(dataset, work, command_mapping, heldout_fraction, seed)
     cfg = recovery_config(work, iters, lr_scale, seed, config)
     eval_frames = select_frames(data, "test", eval_views, eval_max_configs, seed)
