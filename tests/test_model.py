@@ -1,5 +1,7 @@
 """Hash grid, fields and the SelfModel plug-in API (untrained models: structure, not quality)."""
 
+import os
+
 import numpy as np
 import pytest
 import torch
@@ -312,3 +314,18 @@ def test_trbst_density_activation_is_checked():
     config.trbst.density_activation = "Relu"
     with pytest.raises(ValueError, match="trbst.density_activation: expected 'relu' or 'softplus'"):
         SelfModel.create(config, BOX, RANGE, device="cpu")
+
+
+class _Payload:
+    """A pickle that would run a command when unpickled without weights_only."""
+
+    def __reduce__(self):
+        return (os.system, ("touch softnerf-pwned",))
+
+
+def test_loading_a_model_file_runs_no_code(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    torch.save({"format": "softnerf-model/1", "config": {}, "payload": _Payload()}, tmp_path / "evil.pt")
+    with pytest.raises(ValueError, match="evil.pt"):
+        SelfModel.load(tmp_path / "evil.pt")
+    assert not (tmp_path / "softnerf-pwned").exists()

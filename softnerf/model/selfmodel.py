@@ -101,7 +101,7 @@ class SelfModel:
         if not path.exists():
             raise FileNotFoundError(f"{path}: no such model file")
         try:
-            ckpt = torch.load(path, map_location="cpu", weights_only=False)
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)  # a file must not run code
         except Exception as exc:  # a truncated or foreign file
             raise ValueError(f"{path}: cannot be read as a SoftNeRF model ({exc})") from exc
         if "model" in ckpt and "format" not in ckpt:  # a training checkpoint

@@ -19,6 +19,7 @@ from typing import Literal
 import numpy as np
 import torch
 import trimesh
+from scipy import ndimage
 
 log = logging.getLogger(__name__)
 
@@ -106,20 +107,6 @@ def _block_edges(resolution: int, block: int) -> np.ndarray:
     return np.append(edges, resolution - 1)
 
 
-def _dilate(mask: np.ndarray) -> np.ndarray:
-    """Binary dilation by one element with a 3x3x3 cube (separable: one axis at a time)."""
-    out = mask.copy()
-    for axis in range(3):
-        cur = out.copy()
-        lo = [slice(None)] * 3
-        hi = [slice(None)] * 3
-        lo[axis], hi[axis] = slice(1, None), slice(None, -1)
-        cur[tuple(lo)] |= out[tuple(hi)]
-        cur[tuple(hi)] |= out[tuple(lo)]
-        out = cur
-    return out
-
-
 def sample_grid(
     sdf_fn: FieldFn,
     bounds: np.ndarray | torch.Tensor,
@@ -188,7 +175,7 @@ def sample_grid(
     if inside == "negative":
         diag = float(np.linalg.norm(spacing * block))
         hit |= np.minimum.reduce([np.abs(c) for c in corners]) < diag
-    hit = _dilate(hit)
+    hit = ndimage.binary_dilation(hit, structure=np.ones((3, 3, 3), dtype=bool))
 
     # Fine cells of refined blocks -> fine points to query (a point belongs to up to 8 cells).
     cell_block = np.searchsorted(edges, np.arange(r - 1), side="right") - 1

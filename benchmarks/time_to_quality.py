@@ -1,0 +1,148 @@
+"""Step time to the paper's quality on a dataset's test configurations, for the `fast` preset with the
+fused hash-grid kernel and with the pure-PyTorch grid (the code before the kernel), in one run.
+
+    .venv/bin/python benchmarks/time_to_quality.py --data DATA [--iters 3000] [--eval-every 100]
+        [--configs 5] [--resolution 128] [--threads 1] [--rows kernel,torch] [--out FILE]
+
+Every `--eval-every` iterations the model is meshed at `--resolution` for `--configs` test
+configurations (evenly picked) and scored against their ground truth; the evaluation's time is kept out
+of the clock (`experiments.reproduce.CurveRecorder`). The paper's quality (Table II, SoftNeRF): completion
+ratio >= 95.375 %, accuracy <= 0.241 cm, completeness <= 0.766 cm, all three at one evaluation. A row
+stops at the first evaluation that reaches it, or at `--iters`. Each row runs in its own process.
+Benchmarks here are noisy: compare the rows of one run, and read the load printed with them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from softnerf.config import preset
+from softnerf.data import load_dataset
+from softnerf.experiments.reproduce import CurveRecorder
+from softnerf.train.trainer import Trainer
+from softnerf.utils import pick_evenly
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = {"completion_ratio_2cm": 95.375, "accuracy_cm": 0.241, "completeness_cm": 0.766}
+ROWS = {"kernel": "auto", "torch": "off"}  # row -> SOFTNERF_HASH_KERNEL
+
+
+def reached(point: dict) -> bool:
+    values = [point.get(k) for k in PAPER]
+    if any(v is None for v in values):
+        return False
+    ratio, acc, comp = values
+    return (
+        ratio >= PAPER["completion_ratio_2cm"]
+        and acc <= PAPER["accuracy_cm"]
+        and comp <= PAPER["completeness_cm"]
+    )
+
+
+class StopAtQuality(Exception):
+    pass
+
+
+def run_row(args: argparse.Namespace) -> dict:
+    """One training (in this process), stopping at the paper's quality."""
+    dataset = load_dataset(args.data)
+    cfg = preset("fast")
+    cfg.train.iters = args.iters
+    cfg.train.threads = args.threads
+    torch.manual_seed(cfg.train.seed)
+    trainer = Trainer(cfg, dataset, out=None, device="cpu", progress=False)
+    configs = pick_evenly(dataset.configs("test"), args.configs)
+    recorder = CurveRecorder(dataset, configs, args.resolution, args.points, args.eval_every, args.iters)
+
+    def callback(t: Trainer) -> None:
+        before = len(recorder.points)
+        recorder(t)
+        if len(recorder.points) > before:
+            p = recorder.points[-1]
+            print(f"  iter {p['iter']:>5}  step time {p['step_seconds']:>7.1f} s  "
+                  f"ratio {p['completion_ratio_2cm']}  acc {p['accuracy_cm']}  comp {p['completeness_cm']}",
+                  flush=True)  # fmt: skip
+            if reached(p):
+                raise StopAtQuality
+
+    trainer.callbacks.append(callback)
+    recorder.start()
+    t0 = time.perf_counter()
+    try:
+        trainer.train()
+    except StopAtQuality:
+        pass
+    first = next((p for p in recorder.points if reached(p)), None)
+    return {
+        "kernel": os.environ.get("SOFTNERF_HASH_KERNEL", "auto"),
+        "iterations": trainer.iteration,
+        "step_seconds": trainer.elapsed,
+        "wall_seconds": time.perf_counter() - t0,
+        "ms_per_step": 1000 * trainer.elapsed / max(1, trainer.iteration),
+        "reached": first,
+        "curve": recorder.points,
+        "configs": configs,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--iters", type=int, default=3000)
+    ap.add_argument("--eval-every", type=int, default=100)
+    ap.add_argument("--configs", type=int, default=5)
+    ap.add_argument("--resolution", type=int, default=128)
+    ap.add_argument("--points", type=int, default=20_000)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--rows", default="kernel,torch")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "time_to_quality.json")
+    ap.add_argument("--row-out", type=Path, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.row_out is not None:
+        args.row_out.write_text(json.dumps(run_row(args)))
+        return
+    head = subprocess.run(
+        ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    )
+    dirty = subprocess.run(
+        ["git", "-C", str(ROOT), "status", "--porcelain", "softnerf"], capture_output=True, text=True
+    )
+    result = {
+        "commit": head.stdout.strip() + (" (with local changes)" if dirty.stdout.strip() else ""),
+        "data": str(args.data), "iters": args.iters, "eval_every": args.eval_every, "configs": args.configs,
+        "resolution": args.resolution, "threads": args.threads, "paper": PAPER, "rows": {},
+        "machine": f"{os.cpu_count()} CPUs, torch {torch.__version__}",
+    }  # fmt: skip
+    for row in args.rows.split(","):
+        print(f"row {row} (SOFTNERF_HASH_KERNEL={ROWS[row]}), load {os.getloadavg()}", flush=True)
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "row.json"
+            cmd = [sys.executable, __file__, *sys.argv[1:], "--row-out", str(out)]
+            subprocess.run(cmd, check=True, env={**os.environ, "SOFTNERF_HASH_KERNEL": ROWS[row]})
+            result["rows"][row] = {**json.loads(out.read_text()), "load_after": os.getloadavg()}
+    print(f"\n{'row':<8}{'ms/step':>9}{'to quality (step s)':>21}{'at iter':>9}")
+    for row, r in result["rows"].items():
+        first = r["reached"]
+        when = f"{first['step_seconds']:>21.0f}{first['iter']:>9}" if first else f"{'not reached':>21}{'':>9}"
+        print(f"{row:<8}{r['ms_per_step']:>9.0f}{when}")
+    rows = result["rows"]
+    if all(rows.get(k, {}).get("reached") for k in ("kernel", "torch")):
+        ratio = rows["torch"]["reached"]["step_seconds"] / rows["kernel"]["reached"]["step_seconds"]
+        result["speedup_to_quality"] = ratio
+        print(f"time to quality: kernel {ratio:.1f}x faster than the pure-PyTorch grid")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
