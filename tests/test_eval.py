@@ -13,12 +13,27 @@ import pytest
 import torch
 import trimesh
 from scipy.integrate import quad
+from scipy.spatial import cKDTree
 
 from softnerf.config import tiny
 from softnerf.data.labelled import labelled_points
 from softnerf.eval import commands
-from softnerf.eval.evaluate import evaluate
-from softnerf.eval.metrics import ALL_KEYS, mask_metrics, mean_metrics, mesh_metrics
+from softnerf.eval.body import fit_body
+from softnerf.eval.evaluate import evaluate, format_table, markdown_table, sorted_configs
+from softnerf.eval.metrics import (
+    ALL_KEYS,
+    MESH_KEYS,
+    SHAPE_KEYS,
+    mask_metrics,
+    mean_metrics,
+    mesh_metrics,
+    point_metrics,
+    sample_surface,
+    shape_metrics,
+    summary_metrics,
+    worst_value,
+)
+from softnerf.experiments.demo import SHAPE_VIEWS, report_lines, shape_figures
 from softnerf.model import SelfModel
 from softnerf.render.mesh import extract_mesh, extract_mesh_occupancy, sample_grid
 
@@ -66,7 +81,7 @@ def test_hemisphere_cap_completion_ratio_and_completeness_match_geometry():
     gt = sphere(r, subdivisions=5)
     cap = hemisphere(r)
     assert cap.area == pytest.approx(2 * math.pi * r**2, rel=0.002)
-    got = mesh_metrics(cap, gt, n_points=50_000)
+    got = mesh_metrics(cap, gt, n_points=50_000, shape=False)  # a sphere has no tip
     # A gt point at angle phi below the rim is 2 r sin(phi / 2) from it (chord); the band within t
     # of the rim holds sin(phi0) / 2 of the sphere's area, phi0 = 2 asin(t / 2r).
     phi0 = 2 * math.asin(t / (2 * r))
@@ -117,6 +132,197 @@ def test_empty_or_degenerate_prediction_gives_inf_and_zero_with_a_warning(pred, 
 def test_empty_ground_truth_is_an_error():
     with pytest.raises(ValueError, match="gt"):
         mesh_metrics(sphere(0.05), trimesh.Trimesh())
+
+
+# ---------------------------------------------------------------- finer 3D metrics (issue 12)
+
+
+def test_fscore_1mm_sees_a_gap_of_one_and_a_half_millimetres():
+    r = 0.02  # 20k points on 0.005 m^2: sample spacing 0.5 mm, far below the gaps
+    near = mesh_metrics(sphere(r), sphere(r + 0.0003), n_points=N, shape=False)
+    far = mesh_metrics(sphere(r), sphere(r + 0.0015), n_points=N, shape=False)
+    assert near["fscore_1mm"] > 99.0 and near["fscore_2mm"] == pytest.approx(100.0)
+    assert far["fscore_1mm"] < 1.0 and far["fscore_2mm"] > 99.0
+    # every point is about the gap away in both directions: the 95th percentile is just above it
+    assert 1.5 < far["p95_pred_to_gt_mm"] < 2.0 and 1.5 < far["p95_gt_to_pred_mm"] < 2.0
+
+
+def test_hemisphere_p95_and_the_completion_ratio_in_both_directions():
+    r, t = 0.1, 0.02
+    gt_points = sample_surface(sphere(r, subdivisions=5), N, seed=1)
+    cap_points = sample_surface(hemisphere(r), N // 2, seed=0)
+    got = point_metrics(cap_points, gt_points)
+    # gt -> pred: half the sphere is covered; a missing gt point at angle phi below the rim is
+    # 2 r sin(phi / 2) away, and the missing half's area below phi is sin(phi) of it: its 90th
+    # percentile (the whole sphere's 95th) is at sin(phi) = 0.9.
+    assert got["p95_gt_to_pred_mm"] == pytest.approx(1000 * 2 * r * math.sin(math.asin(0.9) / 2), rel=0.03)
+    # every predicted point is on the ground truth: only the sampling bias (spacing 2.5 mm here) is left
+    assert got["p95_pred_to_gt_mm"] < 0.05 * got["p95_gt_to_pred_mm"]
+    assert got["completion_ratio_2cm_pred_to_gt"] == pytest.approx(100.0)
+    phi0 = 2 * math.asin(t / (2 * r))
+    assert got["completion_ratio_2cm"] == pytest.approx(100 * (0.5 + 0.5 * math.sin(phi0)), abs=1.5)
+    # the other way round: a whole sphere predicted for a half one; extra surface lowers pred -> gt only
+    swapped = point_metrics(gt_points, cap_points)
+    assert swapped["completion_ratio_2cm_pred_to_gt"] == pytest.approx(got["completion_ratio_2cm"], abs=0.5)
+    assert swapped["completion_ratio_2cm"] == pytest.approx(100.0)
+    assert swapped["p95_pred_to_gt_mm"] == pytest.approx(got["p95_gt_to_pred_mm"], rel=0.02)
+
+
+def arc(length: float, bend_deg: float = 0.0, toward=(0.0, 1.0, 0.0), n: int = 241):
+    """Centreline points (n, 3) and unit tangents of a planar arc from the origin along +X, bending by
+    `bend_deg` in total toward `toward` (a unit vector normal to X)."""
+    s = np.linspace(0.0, length, n)
+    x, side = np.array([1.0, 0.0, 0.0]), np.asarray(toward, dtype=np.float64)
+    if bend_deg == 0:
+        return np.outer(s, x), np.tile(x, (n, 1))
+    k = math.radians(bend_deg) / length
+    c = np.outer(np.sin(k * s) / k, x) + np.outer((1 - np.cos(k * s)) / k, side)
+    return c, np.outer(np.cos(k * s), x) + np.outer(np.sin(k * s), side)
+
+
+def tube(length: float, radius: float, bend_deg: float = 0.0, toward=(0.0, 1.0, 0.0), n_around: int = 48):
+    """A watertight tube of constant radius with flat ends around `arc(...)`; its tip (the end face's
+    centre) is the arc's end point."""
+    c, t = arc(length, bend_deg, toward)
+    normal = np.cross([1.0, 0.0, 0.0], toward)  # of the bend's plane, the same all along
+    d1 = np.cross(normal, t)
+    th = np.linspace(0, 2 * math.pi, n_around, endpoint=False)
+    rings = c[:, None] + radius * (
+        np.cos(th)[None, :, None] * d1[:, None] + np.sin(th)[None, :, None] * normal
+    )
+    K, j = len(c), np.arange(n_around)
+    a = np.arange(K - 1)[:, None] * n_around + j
+    b = np.arange(K - 1)[:, None] * n_around + (j + 1) % n_around
+    faces = [
+        np.stack([a, b, b + n_around], -1).reshape(-1, 3),
+        np.stack([a, b + n_around, a + n_around], -1).reshape(-1, 3),
+    ]
+    faces += [np.stack([np.full(n_around, K * n_around), (j + 1) % n_around, j], -1)]
+    last = (K - 1) * n_around
+    faces += [np.stack([np.full(n_around, K * n_around + 1), last + j, last + (j + 1) % n_around], -1)]
+    mesh = trimesh.Trimesh(np.vstack([rings.reshape(-1, 3), c[:1], c[-1:]]), np.vstack(faces), process=False)
+    if mesh.volume < 0:
+        mesh.invert()
+    return mesh
+
+
+def tube_tip(length: float, bend_deg: float = 0.0, toward=(0.0, 1.0, 0.0)) -> np.ndarray:
+    return arc(length, bend_deg, toward)[0][-1]
+
+
+L_TUBE, R_TUBE, BEND = 0.15, 0.006, 45.0
+
+
+@pytest.mark.parametrize(
+    "length, bend, toward",
+    [(L_TUBE, BEND, (0.0, 1.0, 0.0)), (L_TUBE, 0.0, (0.0, 1.0, 0.0)), (0.2, 240.0, (0.0, 0.0, -1.0))],
+    ids=["bent", "straight", "curled-past-the-base-plane"],
+)
+def test_body_tip_and_coordinate_on_analytic_tubes(length, bend, toward):
+    m = tube(length, R_TUBE, bend, toward)
+    assert m.is_watertight
+    points = sample_surface(m, N, seed=3)
+    body = fit_body(points)
+    assert body.connected.all()
+    assert np.linalg.norm(body.tip - tube_tip(length, bend, toward)) < 1.5e-3
+    assert body.length == pytest.approx(length, abs=2e-3)
+    # the body coordinate is the normalised arclength of the nearest centreline point
+    c, _ = arc(length, bend, toward, n=2001)
+    _, i = cKDTree(c).query(points)
+    assert np.abs(body.coordinate - i / 2000).mean() < 0.01
+    if bend == 240.0:  # the body's point farthest from the base is not the tip, by 1 cm and more
+        assert np.linalg.norm(body.tip) < np.linalg.norm(points, axis=1).max() - 0.01
+
+
+def test_capsule_tip_is_its_pole():
+    r, h = 0.008, 0.12
+    m = trimesh.creation.capsule(height=h, radius=r)  # along z, centred: turn it to +X, base at x = 0
+    m.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, [0, 1, 0]))
+    m.apply_translation([h / 2 + r, 0, 0])
+    body = fit_body(sample_surface(m, N, seed=0))
+    assert body.tip == pytest.approx([h + 2 * r, 0.0, 0.0], abs=1e-3)
+
+
+@pytest.mark.parametrize(
+    "pred, error, along",
+    [
+        (tube(L_TUBE, R_TUBE, BEND), 0.0, 0.0),
+        # same curvature, 1 cm shorter or longer: the tip moves 1 cm along the body
+        (tube(L_TUBE - 0.01, R_TUBE, BEND * (L_TUBE - 0.01) / L_TUBE), 10.0, -10.0),
+        (tube(L_TUBE + 0.01, R_TUBE, BEND * (L_TUBE + 0.01) / L_TUBE), 10.0, 10.0),
+        # bent the other way: the tips are mirror images across the X axis
+        (tube(L_TUBE, R_TUBE, BEND, (0.0, -1.0, 0.0)), 2000 * tube_tip(L_TUBE, BEND)[1], None),
+        (tube(L_TUBE, R_TUBE, 0.0), 1000 * np.linalg.norm(tube_tip(L_TUBE) - tube_tip(L_TUBE, BEND)), None),
+    ],
+    ids=["same", "short", "long", "bent-the-other-way", "straight"],
+)
+def test_tip_error_grows_when_the_tip_is_short_long_or_bent_the_other_way(pred, error, along):
+    gt_points = sample_surface(tube(L_TUBE, R_TUBE, BEND), N, seed=1)
+    got = shape_metrics(sample_surface(pred, N, seed=0), gt_points)
+    if error == 0.0:
+        assert got["tip_error_mm"] < 1.0  # two samplings of one mesh: the estimate's own noise
+    else:
+        assert got["tip_error_mm"] == pytest.approx(error, abs=1.0)
+    if along is not None:
+        assert got["tip_along_mm"] == pytest.approx(along, abs=1.0)
+
+
+def test_errors_along_the_arclength_locate_a_missing_last_fifth():
+    gt = tube(L_TUBE, R_TUBE)
+    short = tube(0.8 * L_TUBE, R_TUBE)
+    got = mesh_metrics(short, gt, n_points=N)
+    # the gt points past 0.8 L (side wall, and the end face 0.2 L from the short tube's end face) are
+    # as far from the prediction as their distance along the axis to its end.
+    side, disk = 2 * math.pi * R_TUBE * 0.2 * L_TUBE, math.pi * R_TUBE**2
+    expected = (side * 0.1 * L_TUBE + disk * 0.2 * L_TUBE) / (side + disk)
+    assert got["completeness_last20_mm"] == pytest.approx(1000 * expected, rel=0.05)
+    assert got["completeness_base_mm"] < 0.5 and got["completeness_middle_mm"] < 0.5
+    assert got["tip_error_mm"] == pytest.approx(1000 * 0.2 * L_TUBE, abs=1.0)
+    assert got["tip_along_mm"] == pytest.approx(-1000 * 0.2 * L_TUBE, abs=1.0)
+    assert got["p95_gt_to_pred_mm"] > 20.0 and got["p95_pred_to_gt_mm"] < 1.0
+
+
+def test_failed_prediction_gives_inf_shape_errors():
+    got = mesh_metrics(None, tube(L_TUBE, R_TUBE), n_points=1000)
+    assert set(got) == set(MESH_KEYS + SHAPE_KEYS)
+    assert got["tip_error_mm"] == math.inf and got["completeness_last20_mm"] == math.inf
+    assert got["fscore_1mm"] == 0.0 and got["completion_ratio_2cm_pred_to_gt"] == 0.0
+    assert math.isnan(got["tip_along_mm"])
+
+
+def test_summary_median_and_worst_follow_each_keys_direction():
+    per = {
+        "0": {"tip_error_mm": 1.0, "tip_along_mm": -4.0, "fscore_2mm": 90.0},
+        "1": {"tip_error_mm": 7.0, "tip_along_mm": 2.0, "fscore_2mm": 60.0},
+        "2": {"tip_error_mm": 3.0, "tip_along_mm": math.nan, "fscore_2mm": 80.0},
+    }
+    got = summary_metrics(per)
+    assert got["mean"]["tip_error_mm"] == pytest.approx(11 / 3)
+    assert got["median"]["tip_error_mm"] == 3.0 and got["worst"]["tip_error_mm"] == 7.0
+    assert got["worst_config"]["tip_error_mm"] == "1"
+    assert got["worst"]["fscore_2mm"] == 60.0 and got["worst_config"]["fscore_2mm"] == "1"
+    assert got["worst"]["tip_along_mm"] == -4.0 and got["median"]["tip_along_mm"] == -1.0
+    per["3"] = {"tip_error_mm": math.inf, "tip_along_mm": math.nan, "fscore_2mm": 0.0}
+    got = summary_metrics(per)
+    assert got["worst"]["tip_error_mm"] == math.inf and got["worst_config"]["tip_error_mm"] == "3"
+    assert got["median"]["tip_error_mm"] == 5.0 and got["mean"]["tip_error_mm"] == pytest.approx(11 / 3)
+    assert worst_value("tip_error_mm", [math.nan]) != worst_value("tip_error_mm", [math.nan])  # NaN
+
+
+def test_table_is_sorted_by_tip_error_worst_first():
+    per = {
+        "3": {"tip_error_mm": 2.0, "fscore_2mm": 90.0},
+        "5": {"tip_error_mm": math.nan, "fscore_2mm": math.nan},  # no ground truth: last
+        "7": {"tip_error_mm": 9.5, "fscore_2mm": 40.0},
+        "8": {"tip_error_mm": math.inf, "fscore_2mm": 0.0},  # failed mesh: first
+    }
+    assert sorted_configs(per) == ["8", "7", "3", "5"]
+    lines = format_table(per).splitlines()
+    assert [ln.split()[0] for ln in lines[2:6]] == ["8", "7", "3", "5"]
+    assert [ln.split()[0] for ln in lines[-3:]] == ["mean", "median", "worst"]
+    assert lines[0].split()[:3] == ["config", "tip", "mm"]
+    md = markdown_table(per).splitlines()
+    assert md[2].startswith("| 8 | inf |") and md[-1].startswith("| **worst** | inf |")
 
 
 # ---------------------------------------------------------------- 2D metrics
@@ -381,10 +587,11 @@ def test_evaluate_known_answers_and_metrics_json_shape(tmp_path, caplog):
             FakeModel(offset), ds, split="test", resolution=64, out=out, views=2, progress=False, n_points=N
         )
     doc = json.loads((out / "metrics.json").read_text())
-    assert set(doc) == {"per_config", "mean"}
+    assert set(doc) == {"per_config", "mean", "median", "worst", "worst_config"}
     assert set(doc["per_config"]) == {"0", "1", "2"}
-    for m in [*doc["per_config"].values(), doc["mean"]]:
+    for m in [*doc["per_config"].values(), doc["mean"], doc["median"], doc["worst"], doc["worst_config"]]:
         assert set(m) == set(ALL_KEYS)
+    assert doc["worst"]["tip_error_mm"] is None and doc["worst_config"]["tip_error_mm"] == "1"  # failed
 
     c0 = res["per_config"]["0"]
     assert c0["accuracy_cm"] == pytest.approx(100 * offset, rel=0.05)
@@ -488,3 +695,31 @@ def test_occupancy_level_calibration_recovers_the_level_at_the_true_surface(tmp_
     with pytest.raises(ValueError, match="no ground-truth meshes"):
         Data.mesh_path = lambda self, c: None
         labelled_points(Data(), model.scene_box)
+
+
+# ---------------------------------------------------------------- the demo's report
+
+
+def test_demo_report_shows_predicted_against_true_shapes_and_the_sorted_table(tmp_path):
+    (tmp_path / "gt").mkdir()
+    (tmp_path / "eval" / "meshes").mkdir(parents=True)
+    for c, bend in ((0, BEND), (1, 0.0)):
+        tube(L_TUBE, R_TUBE, bend).export(tmp_path / "gt" / f"c{c:03d}.ply")
+    tube(L_TUBE, R_TUBE, 0.0).export(tmp_path / "eval" / "meshes" / "c000.ply")  # c001: no surface
+
+    class Data:
+        scene_box = np.array([[-0.01, -0.1, -0.1], [0.2, 0.1, 0.1]])
+
+        def mesh_path(self, c):
+            return tmp_path / "gt" / f"c{c:03d}.ply"
+
+    per = {
+        "0": {"tip_error_mm": 57.9, "fscore_2mm": 28.6},
+        "1": {"tip_error_mm": math.inf, "fscore_2mm": 0.0},
+    }
+    names = shape_figures(Data(), tmp_path / "eval", per, tmp_path, width=48)
+    assert names == [v[0] for v in SHAPE_VIEWS] and all((tmp_path / n).stat().st_size > 0 for n in names)
+    text = "\n".join(report_lines({"per_config": per, **summary_metrics(per)}, names))
+    assert all(f"]({n})" in text for n in names)
+    assert text.index("| 1 | inf |") < text.index("| 0 | 57.9 |") < text.index("| **mean** | 57.9 |")
+    assert "tip error: mean 57.9 mm, median inf mm, worst inf mm (config 1)" in text

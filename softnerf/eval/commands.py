@@ -29,8 +29,11 @@ def evaluate(
     views: int | None = None,
     device: str = "auto",
 ) -> None:
-    """3D metrics (Table I: Accuracy, Completeness, Completion ratio, Chamfer-L1, F-score) and 2D mask
-    metrics of a trained model on a dataset split; writes OUT/metrics.json and the predicted meshes.
+    """3D metrics (Table I: Accuracy, Completeness, Completion ratio, Chamfer-L1; F-scores at 1, 2, 5 mm,
+    95th-percentile distances, the completion ratio both ways, the tip error and the errors along the
+    body: docs/results/metrics.md) and 2D mask metrics of a trained model on a dataset split. Prints a
+    table, one row per configuration sorted by tip error (worst first), then mean, median and worst;
+    writes OUT/metrics.json (per configuration, mean, median, worst) and the predicted meshes.
 
     Args:
         run: the trained model's run folder.
@@ -52,7 +55,7 @@ def evaluate(
     dataset = load_dataset(data)
     target = Path(out) if out is not None else Path(run) / f"eval_{split}"
     evaluate_model(model, dataset, split=split, resolution=resolution, out=target, views=views)
-    print(f"wrote {target / 'metrics.json'}")
+    print(f"wrote {target / 'metrics.json'} and the predicted meshes under {target / 'meshes'}")
 
 
 def mesh(

@@ -1,15 +1,19 @@
-"""Evaluate a self-model on a dataset split: Table I metrics per configuration, mask metrics per view.
+"""Evaluate a self-model on a dataset split: 3D metrics per configuration, mask metrics per view.
 
 `metrics.json`:
 ```
-{"per_config": {"<config id>": {"accuracy_cm": .., "completeness_cm": .., "completion_ratio_2cm": ..,
-                                "chamfer_l1_cm": .., "fscore_2mm": .., "fscore_5mm": ..,
-                                "mask_mse": .., "mask_iou": ..}, ...},
- "mean": {same keys}}
+{"per_config": {"<config id>": {<ALL_KEYS>: ..}, ...},
+ "mean": {<ALL_KEYS>: ..}, "median": {..}, "worst": {..}, "worst_config": {<key>: "<config id>"}}
 ```
-Ratios (completion ratio, F-scores, IoU) in percent, distances in cm, mask MSE in [0, 1]. The file is
-strict JSON: inf (a failed mesh) and NaN (not measured: no ground-truth mesh, or no views) are
-written as null; the returned dict keeps them as floats.
+with the keys of `softnerf.eval.metrics.ALL_KEYS`: Table I (`accuracy_cm`, `completeness_cm`,
+`completion_ratio_2cm` (gt -> pred, the paper's), `chamfer_l1_cm`), `completion_ratio_2cm_pred_to_gt`,
+`fscore_1mm` / `_2mm` / `_5mm`, `p95_pred_to_gt_mm`, `p95_gt_to_pred_mm`, `tip_error_mm`, `tip_along_mm`,
+`completeness_base_mm` / `_middle_mm` / `_last20_mm`, `mask_mse`, `mask_iou` (definitions in
+`softnerf.eval.metrics` and docs/results/metrics.md). "worst" is the least of a ratio, the largest of an
+error, the largest in magnitude of `tip_along_mm`. Ratios (completion ratios, F-scores, IoU) in percent,
+distances in cm (Table I) or mm (the rest), mask MSE in [0, 1]. The file is strict JSON: inf (a failed
+mesh) and NaN (not measured: no ground-truth mesh, or no views) are written as null; the returned dict
+keeps them as floats.
 """
 
 from __future__ import annotations
@@ -30,8 +34,8 @@ from softnerf.eval.metrics import (
     MASK_KEYS,
     MESH_KEYS,
     mask_metrics,
-    mean_metrics,
     mesh_metrics,
+    summary_metrics,
 )
 from softnerf.utils import atomic_write, atomic_write_text
 
@@ -126,38 +130,103 @@ def evaluate_config(
     return result
 
 
-def _finite_or_none(metrics: dict[str, float]) -> dict[str, float | None]:
+def _finite_or_none(metrics: dict[str, Any]) -> dict[str, Any]:
     """inf / NaN -> None (JSON null), so that metrics.json is strict JSON."""
-    return {k: (v if math.isfinite(v) else None) for k, v in metrics.items()}
+    return {k: (v if not isinstance(v, float) or math.isfinite(v) else None) for k, v in metrics.items()}
 
 
-def format_table(per_config: dict[str, dict[str, float]], mean: dict[str, float]) -> str:
-    """A plain-text table: one row per configuration, then the mean."""
-    headers = [
-        "config",
-        "acc cm",
-        "comp cm",
-        "ratio2cm%",
-        "chamfer cm",
-        "F@2mm%",
-        "F@5mm%",
-        "maskMSE",
-        "IoU%",
-    ]
-    fmt = ["{:.3f}", "{:.3f}", "{:.2f}", "{:.3f}", "{:.2f}", "{:.2f}", "{:.5f}", "{:.2f}"]
+# (key, header, format) of the columns of `format_table` / `markdown_table`, in order
+COLUMNS = (
+    ("tip_error_mm", "tip mm", "{:.1f}"),
+    ("tip_along_mm", "along mm", "{:+.1f}"),
+    ("completeness_base_mm", "base mm", "{:.2f}"),
+    ("completeness_middle_mm", "mid mm", "{:.2f}"),
+    ("completeness_last20_mm", "last20% mm", "{:.2f}"),
+    ("fscore_1mm", "F@1mm%", "{:.1f}"),
+    ("fscore_2mm", "F@2mm%", "{:.1f}"),
+    ("fscore_5mm", "F@5mm%", "{:.1f}"),
+    ("p95_pred_to_gt_mm", "p95 p>g mm", "{:.2f}"),
+    ("p95_gt_to_pred_mm", "p95 g>p mm", "{:.2f}"),
+    ("accuracy_cm", "acc cm", "{:.3f}"),
+    ("completeness_cm", "comp cm", "{:.3f}"),
+    ("completion_ratio_2cm", "2cm g>p%", "{:.1f}"),
+    ("completion_ratio_2cm_pred_to_gt", "2cm p>g%", "{:.1f}"),
+    ("mask_mse", "maskMSE", "{:.5f}"),
+    ("mask_iou", "IoU%", "{:.1f}"),
+)
 
-    def row(name: str, m: dict[str, float]) -> list[str]:
-        cells = []
-        for key, f in zip(ALL_KEYS, fmt):
-            v = m.get(key, math.nan)
-            cells.append("-" if math.isnan(v) else ("inf" if math.isinf(v) else f.format(v)))
-        return [name, *cells]
 
-    rows = [row(c, m) for c, m in per_config.items()] + [row("mean", mean)]
+def _cell(v: float | None, fmt: str) -> str:
+    if v is None or math.isnan(v):
+        return "-"
+    return "inf" if math.isinf(v) else fmt.format(v)
+
+
+def sorted_configs(per_config: dict[str, dict[str, float]]) -> list[str]:
+    """Configuration ids by tip error, worst first (a failed mesh, inf, first; not measured, NaN, last)."""
+
+    def key(c: str) -> tuple[int, float, str]:
+        v = per_config[c].get("tip_error_mm", math.nan)
+        return (1, 0.0, c) if math.isnan(v) else (0, -v, c)
+
+    return sorted(per_config, key=key)
+
+
+def _rows(per_config: dict[str, dict[str, float]], summary: dict[str, dict[str, Any]]) -> list[list[str]]:
+    """Cells of the table: the configurations by tip error (worst first), then mean, median and worst."""
+    rows = [[c] + [_cell(per_config[c].get(k), f) for k, _, f in COLUMNS] for c in sorted_configs(per_config)]
+    for name in ("mean", "median", "worst"):
+        part = summary.get(name, {})
+        rows.append([name] + [_cell(part.get(k), f) for k, _, f in COLUMNS])
+    return rows
+
+
+def _summary(per_config: dict[str, dict[str, float]], mean: dict[str, float] | None) -> dict[str, Any]:
+    summary = summary_metrics(per_config) if per_config else {"mean": {}, "median": {}, "worst": {}}
+    if mean is not None:
+        summary["mean"] = mean
+    return summary
+
+
+def format_table(
+    per_config: dict[str, dict[str, float]],
+    mean: dict[str, float] | None = None,
+    summary: dict[str, dict[str, Any]] | None = None,
+) -> str:
+    """A plain-text table: one row per configuration, sorted by tip error (worst first), then the mean,
+    median and worst over the configurations (`summary_metrics`; `mean` replaces its mean if given)."""
+    summary = _summary(per_config, mean) if summary is None else summary
+    headers = ["config"] + [h for _, h, _ in COLUMNS]
+    rows = _rows(per_config, summary)
     widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(headers)]
     line = lambda cells: "  ".join(c.rjust(w) for c, w in zip(cells, widths))
     sep = "-" * len(line(headers))
-    return "\n".join([line(headers), sep, *(line(r) for r in rows[:-1]), sep, line(rows[-1])])
+    n = len(per_config)
+    return "\n".join([line(headers), sep, *(line(r) for r in rows[:n]), sep, *(line(r) for r in rows[n:])])
+
+
+def markdown_table(
+    per_config: dict[str, dict[str, float]], summary: dict[str, dict[str, Any]] | None = None
+) -> str:
+    """The same table as `format_table`, as Markdown (for reports)."""
+    summary = _summary(per_config, None) if summary is None else summary
+    headers = ["config"] + [h for _, h, _ in COLUMNS]
+    rows = _rows(per_config, summary)
+    n = len(per_config)
+    rows = rows[:n] + [[f"**{r[0]}**", *r[1:]] for r in rows[n:]]
+    out = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    return "\n".join(out + ["| " + " | ".join(r) + " |" for r in rows])
+
+
+def tip_summary(summary: dict[str, dict[str, Any]]) -> str:
+    """One line: the tip error's mean, median and worst (with its configuration)."""
+    f = lambda v: _cell(v, "{:.1f}")
+    worst_c = summary.get("worst_config", {}).get("tip_error_mm")
+    return (
+        f"tip error: mean {f(summary['mean'].get('tip_error_mm'))} mm, median "
+        f"{f(summary['median'].get('tip_error_mm'))} mm, worst {f(summary['worst'].get('tip_error_mm'))} mm"
+        + (f" (config {worst_c})" if worst_c is not None else "")
+    )
 
 
 def evaluate(
@@ -188,9 +257,11 @@ def evaluate(
         save_meshes: write the predicted meshes under `out/meshes`.
 
     Returns:
-        {"per_config": {str(config id): metrics}, "mean": metrics} with the keys of `ALL_KEYS`;
-        3D metrics are NaN for a configuration without a ground-truth mesh (a real robot), 2D metrics
-        NaN when no view was rendered. The mean follows `mean_metrics` (inf left out, with a warning).
+        {"per_config": {str(config id): metrics}, "mean": metrics, "median": metrics, "worst": metrics,
+        "worst_config": {key: config id}} with the keys of `ALL_KEYS`; 3D metrics are NaN for a
+        configuration without a ground-truth mesh (a real robot), 2D metrics NaN when no view was
+        rendered. The mean follows `mean_metrics` (inf left out, with a warning), median and worst
+        `summary_metrics` (inf kept). Prints the table (`format_table`) and the tip error's summary.
 
     Raises:
         ValueError: the split has no frames, or `views` is negative.
@@ -214,16 +285,30 @@ def evaluate(
             n_points=n_points,
             mesh_out=mesh_out,
         )
-    mean = mean_metrics(per_config)
-    result = {"per_config": per_config, "mean": {k: mean.get(k, math.nan) for k in ALL_KEYS}}
+    summary = summary_metrics(per_config)
+    result: dict[str, dict[str, Any]] = {"per_config": per_config}
+    for name in ("mean", "median", "worst"):
+        result[name] = {k: summary[name].get(k, math.nan) for k in ALL_KEYS}
+    result["worst_config"] = {k: summary["worst_config"].get(k) for k in ALL_KEYS}
     if out is not None:
-        doc = {
-            "per_config": {c: _finite_or_none(m) for c, m in per_config.items()},
-            "mean": _finite_or_none(result["mean"]),
-        }
+        doc = {"per_config": {c: _finite_or_none(m) for c, m in per_config.items()}}
+        doc.update(
+            {name: _finite_or_none(result[name]) for name in ("mean", "median", "worst", "worst_config")}
+        )
         atomic_write_text(Path(out) / "metrics.json", json.dumps(doc, indent=2, allow_nan=False) + "\n")
-    print(format_table(per_config, result["mean"]))
+    print(format_table(per_config, summary=result))
+    print(tip_summary(result))
     return result
 
 
-__all__ = ["MESH_KEYS", "SelfModelLike", "evaluate", "evaluate_config", "format_table"]
+__all__ = [
+    "COLUMNS",
+    "MESH_KEYS",
+    "SelfModelLike",
+    "evaluate",
+    "evaluate_config",
+    "format_table",
+    "markdown_table",
+    "sorted_configs",
+    "tip_summary",
+]

@@ -1,16 +1,92 @@
-"""`softnerf demo`: the quick-start job. A small simulated dataset, a short training, a report."""
+"""`softnerf demo`: the quick-start job. A small simulated dataset, a short training, a report.
+
+The report (OUT/report.md) shows the held-out configurations' predicted shapes against the true ones
+(OUT/shapes_side.png, from the side, and OUT/shapes_top.png, from above) and their metrics, one row per
+configuration sorted by tip error (definitions: docs/results/metrics.md).
+"""
 
 from __future__ import annotations
 
 import shutil
 import time
 from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
 
 from softnerf.config import preset
 from softnerf.data import load_dataset, simulate_dataset
-from softnerf.eval.evaluate import evaluate
+from softnerf.eval.evaluate import evaluate, markdown_table, sorted_configs, tip_summary
+from softnerf.eval.plots import figure_camera, plot_shapes
+from softnerf.render.mesh import padded_bounds
 from softnerf.train.trainer import train_run
 from softnerf.utils import atomic_write_text, write_json
+
+# (file, elevation, azimuth, view) of the shape figures: from the side (bends in Z) and from above (in Y)
+SHAPE_VIEWS = (
+    ("shapes_side.png", 5.0, -90.0, "from the side"),
+    ("shapes_top.png", 80.0, -90.0, "from above"),
+)
+
+
+def _load(path: Path | None) -> trimesh.Trimesh | None:
+    if path is None or not Path(path).is_file():
+        return None
+    mesh = trimesh.load(path, force="mesh", process=False)
+    return mesh if isinstance(mesh, trimesh.Trimesh) and len(mesh.faces) else None
+
+
+def shape_figures(
+    dataset: Any, eval_dir: Path, per_config: dict[str, dict[str, float]], out: Path, width: int = 256
+) -> list[str]:
+    """OUT/shapes_side.png and OUT/shapes_top.png: ground truth | prediction | overlay for each configuration
+    that has a ground-truth mesh (predictions read from EVAL_DIR/meshes/cNNN.ply), worst tip first.
+
+    Returns the names of the files written (none when no configuration has a ground-truth mesh)."""
+    rows = []
+    for c in sorted_configs(per_config):
+        gt = _load(dataset.mesh_path(int(c)))
+        if gt is None:
+            continue
+        pred = _load(Path(eval_dir) / "meshes" / f"c{int(c):03d}.ply")
+        tip = per_config[c].get("tip_error_mm", float("nan"))
+        rows.append((f"c{int(c):03d}, tip error {tip:.1f} mm", gt, pred))
+    if not rows:
+        return []
+    corners = np.concatenate([m.bounds for _, gt, pred in rows for m in (gt, pred) if m is not None])
+    box = np.asarray(dataset.scene_box, dtype=np.float64)
+    corners = np.clip(corners, box[0], box[1])  # a stray prediction does not shrink the robot
+    extent = float(np.max(corners.max(0) - corners.min(0)))
+    names = []
+    for name, elevation, azimuth, view in SHAPE_VIEWS:
+        camera = figure_camera(padded_bounds(corners, 0.05 * extent), width, elevation, azimuth)
+        plot_shapes(rows, camera, Path(out) / name, title=f"predicted vs true shape, {view}")
+        names.append(name)
+    return names
+
+
+def report_lines(metrics: dict[str, Any], figures: list[str]) -> list[str]:
+    """The metrics part of the report: the shape figures, the per-configuration table, the tip summary
+    and what the columns mean."""
+    lines = [f"![predicted vs true shapes]({name})" for name in figures]
+    lines += [
+        "",
+        "Per held-out configuration, worst tip first (then mean, median and worst over them):",
+        "",
+        markdown_table(metrics["per_config"], metrics),
+        "",
+        tip_summary(metrics) + ".",
+        "",
+        "tip: distance from the predicted to the true tip (the end of the body's backbone, found from each",
+        "mesh alone); along: its signed part along the true tip's direction (negative: too short);",
+        "base / mid / last20%: mean distance from the true surface to the prediction over the first 40 %,",
+        "the next 40 % and the last 20 % of the body; F@t: F-score at t; p95: 95th-percentile distance,",
+        "prediction to truth (p>g) and truth to prediction (g>p); acc / comp: Accuracy / Completeness;",
+        "2cm g>p: the paper's completion ratio (true points within 2 cm of the prediction), 2cm p>g the",
+        "other way. Definitions: docs/results/metrics.md.",
+    ]
+    return lines
 
 
 def demo(
@@ -24,10 +100,10 @@ def demo(
     overwrite: bool = False,
 ) -> None:
     """Simulate a small trunk dataset, train SoftNeRF (fast preset, few iterations), evaluate it on the
-    held-out configurations and write OUT/report.md.
+    held-out configurations and write OUT/report.md with pictures of predicted against true shapes.
 
     Args:
-        out: output folder (OUT/data, OUT/run, OUT/report.md).
+        out: output folder (OUT/data, OUT/run, OUT/eval, OUT/report.md, OUT/shapes*.png).
         configs: simulated cable configurations.
         views: camera views per configuration.
         resolution: image size in pixels.
@@ -51,9 +127,10 @@ def demo(
     cfg.train.iters = iters
     model = train_run(data, out / "run", cfg, device=device)
     t_train = time.perf_counter() - t0 - t_sim
-    metrics = evaluate(model, load_dataset(data), split="test", resolution=128, out=out / "eval", views=4)
+    dataset = load_dataset(data)
+    metrics = evaluate(model, dataset, split="test", resolution=128, out=out / "eval", views=4)
+    figures = shape_figures(dataset, out / "eval", metrics["per_config"], out)
     t_eval = time.perf_counter() - t0 - t_sim - t_train
-    mean = metrics["mean"]
     lines = [
         "# SoftNeRF demo report",
         "",
@@ -62,12 +139,8 @@ def demo(
         f"Training: SoftNeRF, `fast` preset, {iters} iterations in {t_train:.0f} s on {model.device}.",
         f"Evaluation on the held-out configurations (meshes at 128^3, 4 views each) in {t_eval:.0f} s.",
         "",
-        "| metric | value |",
-        "|---|---|",
-        *[f"| {k} | {v:.3f} |" for k, v in mean.items()],
+        *report_lines(metrics, figures),
         "",
-        "Accuracy: mean distance from the predicted surface to the ground truth; Completeness: from the",
-        "ground truth to the prediction; Completion ratio: share of ground-truth points within 2 cm (cm, %).",
         "A demo-sized run: see docs/results for the full-size numbers.",
     ]
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
