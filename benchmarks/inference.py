@@ -77,6 +77,7 @@ def measure(run: Path, data: Path, width: int, resolution: int, candidates: int,
         torch.set_num_threads(n)
         for name, (fn, repeat) in jobs.items():
             rows.append({"job": name, "threads": n, **timed(fn, counter, repeat)})
+            print(f"  {name} ({n} thread(s)): {rows[-1]['seconds']:.3f} s", file=sys.stderr, flush=True)
     mask = model.render(camera, cables, with_rgb=False)["mask"]
     return {
         "rows": rows,

@@ -3,6 +3,9 @@ the colour, Eikonal and mask losses (Eq. 3, 7, 8, summed by Eq. 9). Its surface 
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
 import torch
 from torch import nn
 
@@ -111,7 +114,7 @@ class SoftNeRF(SelfModelNet):
         if rays.numel():
             oh, dh, fh = o[rays], rays_d[rays], fk[rays]
             z, sdf = search_samples(
-                lambda x, i: field.sdf(x, fh[i]), oh, dh, near[rays], far[rays], self.cfg.render
+                lambda x, i: field.sdf(x, fh[i]), oh, dh, near[rays], far[rays], self.search_config(box)
             )
             weights = section_weights(sdf, field.inv_s())
             acc = weights.sum(dim=-1)
@@ -130,6 +133,16 @@ class SoftNeRF(SelfModelNet):
         if rgb is not None:
             out["rgb"] = rgb
         return out
+
+    def search_config(self, box: torch.Tensor) -> RenderConfig:
+        """The render config with as many uniform samples across `box` as the configured number gives
+        across the whole render box (so a bound keeps the sample spacing; at least 16)."""
+        cfg = self.cfg.render
+        full = self.render_box(cfg.box_margin)
+        share = float((box[1] - box[0]).clamp_min(0).norm() / (full[1] - full[0]).norm())
+        return dataclasses.replace(
+            cfg, n_uniform=max(16, min(cfg.n_uniform, math.ceil(cfg.n_uniform * share)))
+        )
 
     @torch.no_grad()
     def surface_bound(self, f_k: torch.Tensor, resolution: int = 24) -> torch.Tensor:
