@@ -163,6 +163,7 @@ class TrainConfig:
     w_color: float = 1.0  # Eq. 9
     w_eikonal: float = 0.1
     w_mask: float = 0.1
+    mask_loss_pass_through: bool = False  # Eq. 8's clamp passes the gradient (see model.losses.mask_loss)
     eikonal: Literal["analytic", "finite_difference"] = "analytic"
     fd_eps: float = 1e-3  # finite-difference step in normalised units
     color_loss_in_mask_only: bool = False  # real data: the background is not part of the model

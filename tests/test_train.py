@@ -168,3 +168,21 @@ def test_cli_exposes_the_config_tree_and_a_saved_config_reproduces_the_run(tiny_
     assert exit_info.value.code == 2
     assert "train.iters: expected an integer >= 1, got 0" in capsys.readouterr().err
     assert not (tmp_path / "c").exists()
+
+
+def test_mask_loss_pass_through_pulls_in_a_robot_pixel_rendered_empty():
+    from softnerf.model.losses import mask_loss
+
+    acc = torch.tensor([0.0, 0.5, 1.0], requires_grad=True)  # a missing tip pixel, an edge, a full one
+    gt = torch.tensor([1.0, 1.0, 0.0])
+    mask_loss(acc, gt).backward()
+    assert acc.grad[0] == 0.0  # the plain clamp: no gradient where the model renders nothing
+    plain = mask_loss(acc, gt).item()
+    acc.grad = None
+    through = mask_loss(acc, gt, pass_through=True)
+    assert through.item() == pytest.approx(plain)  # the same value
+    through.backward()
+    # d BCE / d p = -y / p + (1 - y) / (1 - p), averaged over 3 pixels, at the clamped p
+    eps = 1e-3
+    expected = torch.tensor([-1 / eps, -1 / 0.5, 1 / eps]) / 3
+    assert torch.allclose(acc.grad, expected, rtol=1e-4)

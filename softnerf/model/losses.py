@@ -21,9 +21,16 @@ def eikonal_loss(gradients: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:
     return (err * inside).sum() / inside.sum().clamp_min(1)
 
 
-def mask_loss(accumulated: torch.Tensor, mask_gt: torch.Tensor) -> torch.Tensor:
-    """Eq. 8: BCE between the accumulated weight O_hat = sum_i T_i alpha_i and the input mask."""
-    return F.binary_cross_entropy(accumulated.clamp(1e-3, 1.0 - 1e-3), mask_gt)
+def mask_loss(accumulated: torch.Tensor, mask_gt: torch.Tensor, pass_through: bool = False) -> torch.Tensor:
+    """Eq. 8: BCE between the accumulated weight O_hat = sum_i T_i alpha_i and the input mask, O_hat
+    clamped to (eps, 1 - eps). The plain clamp has no gradient where it acts, so a robot pixel that the
+    model renders empty (a missing tip) is never pulled in; `pass_through` keeps the clamped value but
+    passes the gradient through the clamp."""
+    eps = 1e-3
+    clamped = accumulated.clamp(eps, 1.0 - eps)
+    if pass_through:
+        clamped = accumulated + (clamped - accumulated).detach()
+    return F.binary_cross_entropy(clamped, mask_gt)
 
 
 def psnr(rgb: torch.Tensor, rgb_gt: torch.Tensor) -> float:

@@ -167,5 +167,5 @@ class SoftNeRF(SelfModelNet):
         return {
             "color": (train.w_color, color_loss(out.rgb, batch["rgb"], weight)),  # Eq. 3
             "eikonal": (train.w_eikonal, eikonal_loss(out.gradients, out.inside)),  # Eq. 7
-            "mask": (train.w_mask, mask_loss(out.mask, batch["mask"])),  # Eq. 8
+            "mask": (train.w_mask, mask_loss(out.mask, batch["mask"], train.mask_loss_pass_through)),  # Eq. 8
         }  # summed by the trainer: Eq. 9
