@@ -4,11 +4,17 @@ Each subcommand is a typed function in the module of the stage it belongs to: it
 tyro) is the command line, or, for commands over the whole config tree (`train`), it parses its own
 arguments with tyro. Only the chosen command's module is imported, so `softnerf --help` and light
 commands start fast.
+
+Errors: bad input (a ValueError, the field named by the raiser) and every file-system error (OSError:
+missing, read-only, a folder where a file goes, a file where a folder goes, a truncated file) is one
+line naming the path on stderr and exit status 1, never a traceback. `-v` / `-q` before the command set
+the logging level (INFO / ERROR; WARNING by default) of the one stderr handler of the `softnerf` logger.
 """
 
 from __future__ import annotations
 
 import importlib
+import logging
 import sys
 
 import tyro
@@ -22,24 +28,80 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("softnerf.eval.commands:evaluate", "3D and 2D metrics of a trained model on a split"),
     "mesh": ("softnerf.eval.commands:mesh", "export the predicted mesh for given cable lengths"),
     "render": ("softnerf.eval.commands:render", "render the model for given cable lengths and a camera"),
-    "plan": ("softnerf.experiments.planning_benchmark:plan_command", "3D-aware motion planning: cable lengths for a target shape"),
+    "plan": (
+        "softnerf.experiments.planning_benchmark:plan_command",
+        "3D-aware motion planning: cable lengths for a target shape",
+    ),
     "damage": ("softnerf.experiments.damage_scenario:damage_command", "damage detection and recovery"),
     "import-video": ("softnerf.data.real.commands:import_video", "videos/photos of a real robot -> dataset"),
     "capture": ("softnerf.data.real.commands:simulate_capture", "simulate a hand-held video capture"),
     "bench": ("softnerf.experiments.commands:bench", "reproduction benchmarks (Table II / Fig. 4)"),
+    "view": ("softnerf.viewer.commands:view", "interactive 3D viewer of a self-model in the browser (viser)"),
     "demo": ("softnerf.experiments.demo:demo", "the quick-start job: small dataset, short training, report"),
 }
 
 
 def _usage() -> str:
     width = max(len(n) for n in COMMANDS)
-    lines = ["usage: softnerf COMMAND [options]   (softnerf COMMAND --help for its options)", "", "commands:"]
+    lines = [
+        "usage: softnerf [-v | -q] COMMAND [options]   (softnerf COMMAND --help for its options)",
+        "",
+        "  -v, --verbose  also show progress notes (logging level INFO; -vv: DEBUG)",
+        "  -q, --quiet    show errors only (no warnings)",
+        "",
+        "commands:",
+    ]
     lines += [f"  {name:<{width}}  {doc}" for name, (_, doc) in COMMANDS.items()]
     return "\n".join(lines)
 
 
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever sys.stderr is at the time (as logging's last-resort handler does)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+
+    @property
+    def stream(self):  # type: ignore[override]
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:  # the base class sets it; ignore
+        pass
+
+
+def setup_logging(verbosity: int) -> None:
+    """One stderr handler on the `softnerf` logger ("softnerf: warning: ..."), its level from -v / -q."""
+    level = {-1: logging.ERROR, 0: logging.WARNING, 1: logging.INFO}.get(verbosity, logging.DEBUG)
+    logger = logging.getLogger("softnerf")
+    handler = next((h for h in logger.handlers if isinstance(h, _StderrHandler)), None)
+    if handler is None:
+        handler = _StderrHandler()
+        handler.setFormatter(logging.Formatter("softnerf: %(levelname)s: %(message)s"))
+        logger.addHandler(handler)
+    logging.addLevelName(logging.WARNING, "warning")
+    logging.addLevelName(logging.INFO, "info")
+    logging.addLevelName(logging.ERROR, "error")
+    logging.addLevelName(logging.DEBUG, "debug")
+    logger.setLevel(level)
+
+
+def error_line(exc: BaseException) -> str:
+    """One line for an error: an OSError as 'PATH: reason', anything else its own message."""
+    if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
+        where = str(exc.filename) + (f" -> {exc.filename2}" if exc.filename2 is not None else "")
+        return f"{where}: {exc.strerror}"
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return "; ".join(lines) if lines else type(exc).__name__
+
+
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
+    verbosity = 0
+    while argv and argv[0] in ("-v", "-vv", "--verbose", "-q", "--quiet"):
+        flag = argv.pop(0)
+        verbosity = -1 if flag in ("-q", "--quiet") else verbosity + (2 if flag == "-vv" else 1)
+    setup_logging(verbosity)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())
         return
@@ -62,9 +124,9 @@ def main(argv: list[str] | None = None) -> None:
             func(rest, prog=f"softnerf {name}")
         else:
             tyro.cli(func, args=rest, prog=f"softnerf {name}")
-    except (ValueError, FileNotFoundError, FileExistsError) as exc:
-        # Bad input: a clear one-line message (file and field named by the raiser), no traceback.
-        print(f"softnerf {name}: error: {exc}", file=sys.stderr)
+    except (ValueError, OSError) as exc:
+        # Bad input, or the file system said no: one line naming the file (and field), no traceback.
+        print(f"softnerf {name}: error: {error_line(exc)}", file=sys.stderr)
         raise SystemExit(1) from exc
 
 

@@ -1,0 +1,242 @@
+"""The viewer's Python side without a browser: scene building, slider callbacks, coarse/fine mesh updates,
+ground truth and tip error, dataset frusta, model views, planning, damage, reload, bad input.
+
+Most tests drive `ViewerApp` on `RecordingUI` (the UI adapter in memory) and `threaded=False`; one test
+runs the real `MeshScheduler` thread, one starts the viser server. The real-model tests share one tiny
+run (`tiny_run`, also used by tests/test_viewer_browser.py), trained once per session."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import trimesh
+
+from softnerf.tasks.planning import PlanConfig
+from softnerf.viewer.app import (
+    SPLIT_COLORS,
+    MeshScheduler,
+    ViewerApp,
+    ViewerSettings,
+    body_tip,
+    newest_checkpoint,
+    open_dataset,
+    parse_cables_mm,
+)
+from softnerf.viewer.commands import address_lines, view
+from softnerf.viewer.ui import RecordingUI
+
+
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """(run, data): the `tiny` dataset (seed 3) and a 30-iteration tiny model on it, made once per
+    session (both viewer test files call this)."""
+    from softnerf.config import tiny
+    from softnerf.data import simulate_dataset
+    from softnerf.train.trainer import train_run
+
+    root = tmp_path_factory.getbasetemp() / "viewer_tiny"
+    data, run = root / "data", root / "run"
+    if not (root / "done").exists():
+        shutil.rmtree(root, ignore_errors=True)
+        root.mkdir(parents=True)
+        simulate_dataset(data, preset="tiny", seed=3, progress=False)
+        cfg = tiny()
+        cfg.train.iters = 30
+        train_run(data, run, cfg, device="cpu", progress=False)
+        (root / "done").write_text("ok\n")
+    return run, data
+
+
+@pytest.fixture(scope="session")
+def tiny(tmp_path_factory):
+    return tiny_run(tmp_path_factory)
+
+
+SETTINGS = dict(
+    coarse=24, fine=40, debounce=0.05, render_size=32, thumbnail=16, damage_views=2, damage_configs=2
+)
+QUICK_PLAN = PlanConfig(points=8, samples=32, rounds=1, refine_steps=2)
+
+
+class CapsuleModel:
+    """A stand-in self-model of any number of cables: a capsule along +X from the origin whose length
+    grows with the mean cable length; records the mesh resolutions asked for."""
+
+    def __init__(self, num_cables: int = 3):
+        self.num_cables = num_cables
+        self.cable_names = [f"tendon{i}" for i in range(num_cables)]
+        self.cable_length_range = np.tile([0.18, 0.21], (num_cables, 1))
+        self.scene_box = np.array([[-0.02, -0.12, -0.12], [0.22, 0.12, 0.12]])
+        self.config = SimpleNamespace(preset="capsule", train=SimpleNamespace(error_downsample=4))
+        self.method = "capsule"
+        self.resolutions: list[int] = []
+
+    def mesh(self, cable_lengths, resolution=256):
+        self.resolutions.append(resolution)
+        length = 0.1 + 3.0 * (float(np.mean(cable_lengths)) - 0.18)
+        m = trimesh.creation.capsule(height=length, radius=0.01, count=[8, 8])
+        m.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
+        m.apply_translation([length / 2 + 0.01, 0, 0])
+        return m
+
+
+def test_sliders_meshes_and_resolution_for_any_number_of_cables():
+    ui = RecordingUI()
+    model = CapsuleModel(num_cables=3)
+    app = ViewerApp(ui, model, settings=ViewerSettings(**SETTINGS), threaded=False)
+    app.build()
+    sliders = [ui.control(f"tendon{i} (mm)") for i in range(3)]
+    assert [s.range[:2] for s in sliders] == [(180.0, 210.0)] * 3  # mm, the model's range
+    assert all(s.value == 195.0 for s in sliders)  # mid-range without a dataset
+    assert ui.scene["/model/mesh"]["kind"] == "mesh" and app.shown["level"] == "coarse"
+    assert "24³ (coarse" in app.controls["status"].value
+    assert "No robot.json" in "".join(str(c.value) for c in ui.controls.values() if c.kind == "markdown")
+    app.scheduler.settle()
+    assert model.resolutions == [24, 40] and "40³ (fine" in app.controls["status"].value
+    before = ui.scene["/model/mesh"]["vertices"].copy()
+    sliders[1].user(210.0)  # a user drags cable 1 to its maximum
+    assert app.cables[1] == pytest.approx(0.210) and model.resolutions[-1] == 24
+    assert not np.array_equal(before, ui.scene["/model/mesh"]["vertices"])  # the mesh sent changed
+    app.scheduler.settle()
+    assert model.resolutions[-1] == 40
+    app.set_cables(np.array([0.25, 0.17, 0.2]))  # clipped to the range, sliders moved without callbacks
+    assert [s.value for s in sliders] == [210.0, 180.0, 200.0] and model.resolutions[-1] == 24
+    assert app.history[-1]["cables"] == pytest.approx([0.21, 0.18, 0.2])
+
+
+def test_scheduler_is_coarse_while_dragging_then_fine_once_at_rest():
+    calls = []
+
+    def update(cables, level):
+        calls.append((float(cables[0]), level))
+        time.sleep(0.02)
+
+    sched = MeshScheduler(update, debounce=0.15, threaded=True)
+    try:
+        for k in range(10):  # a drag: a request every 10 ms
+            sched.request(np.array([0.18 + k * 1e-3]))
+            time.sleep(0.01)
+        assert sched.settle(timeout=10)
+    finally:
+        sched.close()
+    fine = [c for c, lvl in calls if lvl == "fine"]
+    assert fine == [pytest.approx(0.189)]  # one fine mesh, for where the slider came to rest
+    assert calls[-1][1] == "fine" and calls[-2] == (pytest.approx(0.189), "coarse")
+    assert len(calls) < 11  # drag events arriving during a mesh update are coalesced
+
+
+def test_tip_and_typed_cables():
+    m = trimesh.creation.box(extents=[0.1, 0.02, 0.02])
+    m.apply_translation([0.05, 0, 0])
+    assert np.linalg.norm(body_tip(m)) == pytest.approx(np.linalg.norm([0.1, 0.01, 0.01]))
+    assert body_tip(trimesh.Trimesh()) is None
+    assert parse_cables_mm("180, 190.5 200", 3) == pytest.approx([0.18, 0.1905, 0.2])
+    with pytest.raises(ValueError, match="expected 4 numbers in mm"):
+        parse_cables_mm("180 190", 4)
+
+
+def test_bad_input_is_one_clear_error(tmp_path, tiny):
+    run, data = tiny
+    with pytest.raises(FileNotFoundError, match="not a run folder"):
+        newest_checkpoint(tmp_path)
+    with pytest.raises(FileNotFoundError, match="no such run folder"):
+        view(tmp_path / "nope")
+    with pytest.raises(FileNotFoundError, match="transforms.json"):
+        view(run, data=tmp_path)
+    with pytest.raises(ValueError, match=r"has 4 cables, the model of .* has 3"):
+        open_dataset(data, 3, "RUN")
+    from softnerf.viewer.__main__ import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--run", str(tmp_path)])
+    assert exc.value.code == 1
+
+
+def test_port_in_use_falls_back_to_the_next_free_port():
+    pytest.importorskip("viser")
+    from softnerf.viewer.ui import ViserUI
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        taken = s.getsockname()[1]
+        ui = ViserUI(host="127.0.0.1", port=taken)
+        try:
+            assert ui.port != taken
+        finally:
+            ui.close()
+    lines = address_lines("127.0.0.1", taken + 1, taken)
+    assert lines[0] == f"softnerf view: port {taken} is in use; serving on port {taken + 1} instead"
+    assert lines[1] == f"softnerf view: open http://localhost:{taken + 1}"
+    assert f"ssh -N -L {taken + 1}:localhost:{taken + 1}" in lines[2]
+    assert len(address_lines("127.0.0.1", 8080, 8080)) == 2
+
+
+def test_the_viewer_on_a_tiny_run(tiny, tmp_path):
+    run, data = tiny
+    ui = RecordingUI()
+    settings = ViewerSettings(**SETTINGS, plan=QUICK_PLAN)
+    app = ViewerApp.open(ui, run, device="cpu", settings=settings, threaded=False)  # data from the run
+    app.build()
+    ds = app.dataset
+    assert ds is not None and app.robot is not None and Path(ds.root) == Path(data)
+    # the first configuration shown is a test one; its frusta carry images, coloured by split
+    first = app.config
+    assert ui.control("configuration").value.startswith("test") and ds.frames_of(first)[0].split == "test"
+    frusta = {k: v for k, v in ui.scene.items() if k.startswith("/cameras/")}
+    assert len(frusta) == len(ds.frames_of(first))
+    assert all(v["color"] == SPLIT_COLORS["test"] and v["image"].shape[1] == 16 for v in frusta.values())
+    assert [s.value for s in app.sliders] == pytest.approx(
+        1000 * ds.frames_of(first)[0].cable_lengths, abs=0.06
+    )
+    # ground truth beside it, with the tip error, toggled and side by side
+    assert ui.visible("/truth/mesh") and "tip_error_mm" in app.shown
+    assert "Tip error:" in app.controls["tip"].value and "mm" in app.controls["tip"].value
+    ui.control("show simulator body").user(False)
+    assert not ui.visible("/truth/mesh") and ui.visible("/model/mesh")
+    ui.control("side by side").user(True)
+    assert ui.scene["/truth/mesh"]["position"][1] == pytest.approx(settings.side_offset)
+    assert not ui.visible("/truth/mesh")  # still hidden after the update
+    # picking a train configuration sets the sliders to its cables and shows its cameras
+    label = next(o for o in ui.control("configuration").options if o.startswith("train"))
+    ui.control("configuration").user(label)
+    cfg = ViewerApp.config_id(label)
+    assert app.cables == pytest.approx(np.clip(ds.configs()[cfg], *app.range.T))
+    assert all(v["color"] == SPLIT_COLORS["train"] for k, v in ui.scene.items() if k.startswith("/cameras/"))
+    # the model view: image | mask | depth | error map, and the error map of error-guided sampling
+    view_out = app.render_view()
+    n = app.model.config.train.error_downsample
+    h = -(-ds.frames[0].camera.height // n)
+    assert view_out["error_map"].shape == (h, h) and view_out["downsample"] == n
+    assert ui.control("image | model mask | model depth | error map").value.shape[1] > 4 * 32
+    assert "mask IoU" in app.controls["view_text"].value
+    frustum = next(v for k, v in ui.scene.items() if k.startswith("/cameras/"))
+    frustum["on_click"]()  # clicking a frustum renders that camera (inline here)
+    assert "Frame" in app.controls["view_text"].value
+    # planning toward a test configuration: target, predicted body, simulated result
+    plan = app.run_plan(f"config {app._plan_configs()[0]}", "")
+    assert {"/plan/target", "/plan/predicted", "/plan/simulated"} <= set(ui.scene)
+    assert "tip_error_mm" in plan and "Simulated: tip error" in app.controls["plan_text"].value
+    ui.control("set sliders to the plan").user()
+    assert app.cables == pytest.approx(plan["cable_lengths"])
+    typed = app.run_plan("typed cables", "190 195 200 195")
+    assert "typed cables" in app.controls["plan_text"].value and len(typed["target"]) > 2
+    # damage: per-view mask error and the verdict, on a second dataset (here the same robot)
+    report = app.run_damage(data)
+    assert report.frames == 4 and "damage detected" in app.controls["damage_text"].value
+    assert any(k.startswith("/damage/view") for k in ui.scene) and app.damage_views
+    # a run still training: reload takes the newest checkpoint
+    newer = run / "checkpoints" / "last.pt"
+    os.utime(newer, (time.time() + 5, time.time() + 5))
+    assert app.reload() == newer and str(newer) in app.controls["reload_text"].value
+    # errors in a job are shown on the page, not raised into viser
+    ui.control("dataset folder").user(str(tmp_path / "missing"))
+    ui.control("detect damage").user()
+    assert "**Error** in damage" in app.controls["damage_text"].value
+    app.close()
