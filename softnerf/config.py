@@ -56,8 +56,10 @@ class HashGridConfig:
     base_resolution: int = 32  # R_min = 2^5
     max_resolution: int = 2048  # R_max = 2^11
     init_scale: float = 1e-4
-    # "torch" (pure PyTorch, CPU and CUDA) or "tcnn" (tinycudann's fused grid, CUDA only, opt-in: its
-    # parameters are laid out differently, so a tcnn-trained model loads only where tinycudann does)
+    # "torch" (our HashGrid, CPU and CUDA: on CPU tensors a fused C++ kernel built on first use, the same
+    # maths; SOFTNERF_HASH_KERNEL=off, or a failed build, gives pure PyTorch, see model/hash_kernel.py)
+    # or "tcnn" (tinycudann's fused grid, CUDA only, opt-in: its parameters are laid out differently, so
+    # a tcnn-trained model loads only where tinycudann does)
     backend: Literal["torch", "tcnn"] = "torch"
 
     def __post_init__(self) -> None:

@@ -1,12 +1,21 @@
-"""Small shared helpers, one owner each: atomic writes, JSON, devices, threads and denormals."""
+"""Small shared helpers, one owner each: atomic writes, folder locks, fault injection, JSON, devices,
+threads and denormals."""
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import errno
+import fcntl
 import json
 import math
 import os
-import tempfile
+import secrets
+import signal
+import stat
+import sys
+import threading
+import time
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -15,25 +24,276 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+# ---------------------------------------------------------------- fault injection
+FAULT_ENV = "SOFTNERF_FAULT"
+_fault_hits: dict[str, int] = {}
+
+
+def fault_point(name: str) -> None:
+    """A named point where a test can kill the process: with SOFTNERF_FAULT=NAME the process SIGKILLs
+    itself the first time it gets here, with SOFTNERF_FAULT=NAME@N the N-th time. No-op otherwise."""
+    want = os.environ.get(FAULT_ENV)
+    if not want:
+        return
+    target, _, nth = want.partition("@")
+    if target != name:
+        return
+    _fault_hits[name] = _fault_hits.get(name, 0) + 1
+    if _fault_hits[name] >= (int(nth) if nth else 1):
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+# ---------------------------------------------------------------- durable, umask-respecting writes
+def current_umask() -> int:
+    """The process's umask (read from /proc where it can be, so that no other thread sees it change)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def default_file_mode(path: Path) -> int:
+    """The mode `open(path, "w")` would leave: an existing file keeps its mode, a new one gets
+    0o666 less the umask."""
+    try:
+        return stat.S_IMODE(os.stat(path).st_mode)
+    except FileNotFoundError:
+        return 0o666 & ~current_umask()
+
+
+def fsync_file(path: Path) -> None:
+    """Flush a file's contents to the disk."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def fsync_dir(path: Path) -> None:
+    """Flush a folder's entries (renames, new files) to the disk; a no-op where folders cannot be opened."""
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def temp_name(path: Path, suffix: str = ".tmp") -> Path:
+    """A fresh hidden name next to `path`: .NAME.XXXXXXXX.tmp (see `leftover_temps`)."""
+    path = Path(path)
+    return path.parent / f".{path.name}.{secrets.token_hex(4)}{suffix}"
+
+
+def make_temp_dir(path: Path, suffix: str = ".tmp") -> Path:
+    """A new hidden folder next to `path` (.NAME.XXXXXXXX.tmp), with the mode `mkdir` gives (0o777 less
+    the umask), unlike `tempfile.mkdtemp`'s 0o700."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    for _ in range(100):
+        tmp = temp_name(path, suffix)
+        try:
+            tmp.mkdir(0o777)
+            return tmp
+        except FileExistsError:
+            continue
+    raise FileExistsError(errno.EEXIST, "cannot create a temporary folder", str(path.parent))
+
+
+def leftover_temps(path: Path, suffixes: tuple[str, ...] = (".tmp",)) -> list[Path]:
+    """The hidden temporaries `temp_name` makes for `path` (.NAME.XXXXXXXX.tmp), e.g. left by a killed
+    run. Only call this while holding the lock of `path`: a live writer's are indistinguishable."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        return []
+    prefix = f".{path.name}."
+    found = []
+    for entry in path.parent.iterdir():
+        name = entry.name
+        if not name.startswith(prefix):
+            continue
+        middle, dot, suffix = name[len(prefix) :].rpartition(".")
+        random_part = len(middle) == 8 and all(c.isalnum() or c == "_" for c in middle)
+        if dot and f".{suffix}" in suffixes and random_part:
+            found.append(entry)
+    return sorted(found)
+
 
 def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     """Call `write(tmp)` on a temporary file next to `path`, then rename it onto `path`.
 
-    A crash leaves either the old file or the new one, never half of one."""
+    A crash leaves either the old file or the new one, never half of one: the temporary is flushed to
+    the disk before the rename, and the folder after it. The file gets the mode `open()` would give it
+    (an existing file keeps its mode, a new one 0o666 less the umask). The fault point
+    `write.NAME` (see `fault_point`) sits between the write and the rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, "is a folder, not a file", str(path))
+    mode = default_file_mode(path)
+    for _ in range(100):
+        tmp = temp_name(path)
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+            break
+        except FileExistsError:
+            continue
+        except OSError as exc:  # name the file asked for, not the hidden temporary
+            raise type(exc)(
+                exc.errno, f"cannot write {path.name} here ({exc.strerror})", str(path.parent)
+            ) from None
+    else:
+        raise FileExistsError(errno.EEXIST, "cannot create a temporary file", str(path.parent))
     os.close(fd)
     try:
-        write(Path(tmp))
+        write(tmp)
+        os.chmod(tmp, mode)
+        fault_point(f"write.{path.name}")
+        fsync_file(tmp)
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
+    fsync_dir(path.parent)
 
 
 def atomic_write_text(path: Path, text: str) -> None:
     atomic_write(path, lambda p: p.write_text(text))
+
+
+def check_writable(path: Path, kind: Literal["file", "folder"] = "file") -> None:
+    """Fail now, naming the path, if `path` (a file to write, or a folder to write into) cannot be
+    written: before any long work. Creates missing parent folders (a folder `path` itself too)."""
+    path = Path(path)
+    if kind == "file":
+        if path.is_dir():
+            raise IsADirectoryError(errno.EISDIR, "is a folder; give a file name", str(path))
+        folder = path.parent
+    else:
+        if path.exists() and not path.is_dir():
+            raise NotADirectoryError(errno.ENOTDIR, "exists and is not a folder", str(path))
+        folder = path
+    for parent in [folder, *folder.parents]:
+        if parent.exists():
+            if not parent.is_dir():
+                raise NotADirectoryError(errno.ENOTDIR, "is a file, not a folder", str(parent))
+            break
+    folder.mkdir(parents=True, exist_ok=True)
+    probe = temp_name(folder / "write-test")
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except OSError as exc:
+        raise type(exc)(exc.errno, f"cannot write here ({exc.strerror})", str(folder)) from None
+    os.close(fd)
+    probe.unlink()
+    if kind == "file" and path.exists() and not os.access(path, os.W_OK):
+        raise PermissionError(errno.EACCES, "file is read-only", str(path))
+
+
+# ---------------------------------------------------------------- folder locks
+class LockedError(BlockingIOError):
+    """Another process holds the lock of a folder; the message names the folder and its PID."""
+
+
+_held_locks: dict[str, list[Any]] = {}  # lock file -> [fd, depth]
+_held_guard = threading.Lock()
+
+
+@contextmanager
+def hold_lock(lock_path: Path, what: str) -> Iterator[None]:
+    """An exclusive lock (flock) on `lock_path` for the block, the holder's PID written into it.
+
+    Another process gets a `LockedError` naming `what` and the holder's PID at once (no waiting). The
+    kernel releases the lock when its holder dies, even by SIGKILL, so a stale lock file is simply
+    taken over. Re-entrant within one process. The lock file is removed on release; a taker checks
+    that the file it locked is still the one at `lock_path`, so removing it opens no race."""
+    lock_path = Path(lock_path)
+    key = str(lock_path.resolve())
+    with _held_guard:
+        if key in _held_locks:
+            _held_locks[key][1] += 1
+            nested = True
+        else:
+            nested = False
+    if nested:
+        try:
+            yield
+        finally:
+            with _held_guard:
+                _held_locks[key][1] -= 1
+        return
+    fd = _take_lock(lock_path, what)
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        with _held_guard:
+            _held_locks[key] = [fd, 1]
+        yield
+    finally:
+        with _held_guard:
+            _held_locks.pop(key, None)
+        with contextlib.suppress(OSError):
+            lock_path.unlink()  # still ours: we hold it
+        os.close(fd)  # releases the flock
+
+
+def _take_lock(lock_path: Path, what: str) -> int:
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    for _ in range(100):
+        fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise LockedError(
+                f"{what}: in use by another process (PID {holder}, lock {lock_path}); wait for it to "
+                "finish, or use another folder"
+            ) from None
+        except BaseException:
+            os.close(fd)
+            raise
+        try:
+            same = os.stat(lock_path).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            return fd
+        os.close(fd)  # its holder removed it between our open and our lock: take the new one
+    raise LockedError(f"{what}: cannot take the lock {lock_path} (it keeps changing)")
+
+
+# ---------------------------------------------------------------- worker processes
+def die_with_parent(parent_pid: int | None = None) -> None:
+    """For a worker process's initializer: end the worker when its parent dies, even by SIGKILL
+    (Linux: PR_SET_PDEATHSIG; elsewhere a thread polls the parent's PID every second)."""
+    parent = os.getppid() if parent_pid is None else parent_pid
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.prctl(1, int(signal.SIGKILL), 0, 0, 0) == 0:  # PR_SET_PDEATHSIG = 1
+                if os.getppid() != parent:  # the parent died before the prctl
+                    os._exit(1)
+                return
+        except (OSError, AttributeError):
+            pass
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="die-with-parent").start()
 
 
 def json_ready(value: Any, nonfinite: Literal["null", "raise"] = "null") -> Any:

@@ -17,14 +17,27 @@ zmax]], metres), `configs` (one record per configuration: id, cable lengths, spl
 whatever else the producer knows), and `frames`, each with `file_path`, `mask_path`,
 `transform_matrix` (camera-to-world, OpenGL axes), `cable_lengths`, `config`, `split` and optionally
 `depth_path` and `view`.
+
+Masks are read in any of the common encodings (`decode_mask`): 0/255, 0/1, soft (thresholded at half
+scale), 8- or 16-bit, grey, colour or alpha; a mask that looks inverted (most of the image border is
+"robot") or whose values fit none of them stops the reader with a message naming the file.
+
+Writing is crash-safe and exclusive: a writer holds the lock `.NAME.lock` next to the dataset, writes
+into a hidden `.NAME.XXXXXXXX.tmp` folder, flushes it to the disk and renames it into place; an
+overwrite first renames the old dataset to `.NAME.XXXXXXXX.old`, then the new one in, then deletes the
+backup. The next writer into the same place restores or removes what a killed one left, and says so.
 """
 
 from __future__ import annotations
 
+import errno
+import hashlib
 import json
+import logging
 import os
 import shutil
-import tempfile
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,12 +46,27 @@ import numpy as np
 from PIL import Image
 
 from softnerf.data.cameras import Camera, CameraError
-from softnerf.utils import atomic_write_text, json_ready
+from softnerf.utils import (
+    atomic_write_text,
+    check_writable,
+    fault_point,
+    fsync_dir,
+    fsync_file,
+    hold_lock,
+    json_ready,
+    leftover_temps,
+    make_temp_dir,
+    temp_name,
+)
+
+log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
 SPLITS: tuple[str, ...] = ("train", "val", "test")
 DEPTH_UNIT_SCALE = 1e-4  # metres per unit of the 16-bit depth PNGs (0.1 mm, up to 6.5 m)
 INTRINSIC_KEYS = ("camera_model", "fl_x", "fl_y", "cx", "cy", "w", "h", "k1", "k2", "p1", "p2")
+CABLE_RANGE_TOLERANCE = 1e-6  # metres a frame's cable length may lie outside cable_length_range
+INVERTED_BORDER_SHARE = 0.5  # a mask whose border is more "robot" than this is taken as inverted
 
 
 class DatasetError(ValueError):
@@ -120,29 +148,45 @@ class Dataset:
 
     def load_image(self, frame: Frame) -> np.ndarray:
         """The frame's RGB image, (H, W, 3) uint8."""
-        with Image.open(frame.image_path) as im:
-            rgb = np.asarray(im.convert("RGB"))
+        rgb = _read_image(frame.image_path, "file_path", lambda im: np.asarray(im.convert("RGB")))
         _check_shape(rgb.shape[:2], frame.camera, frame.image_path, "file_path")
         return rgb
 
     def load_mask(self, frame: Frame) -> np.ndarray:
-        """The frame's robot mask, (H, W) bool (True = robot)."""
+        """The frame's robot mask, (H, W) bool (True = robot), from any encoding `decode_mask` reads."""
         if frame.mask_path is None:
             raise DatasetError(f"{self.root / 'transforms.json'}: frames[{frame.index}].mask_path: missing")
-        with Image.open(frame.mask_path) as im:
-            m = np.asarray(im.convert("L"))
-        _check_shape(m.shape, frame.camera, frame.mask_path, "mask_path")
-        return m > 127
+        path = frame.mask_path
+        m = _read_image(path, "mask_path", lambda im: decode_mask(im, f"{path}: mask_path"))
+        _check_shape(m.shape, frame.camera, path, "mask_path")
+        return m
 
     def load_depth(self, frame: Frame) -> np.ndarray | None:
         """The frame's depth along the viewing axis, (H, W) float32 metres, inf where empty; or None."""
         if frame.depth_path is None:
             return None
         scale = float(self.meta.get("depth_unit_scale_factor", DEPTH_UNIT_SCALE))
-        with Image.open(frame.depth_path) as im:
-            raw = np.asarray(im).astype(np.float32)
+        raw = _read_image(frame.depth_path, "depth_path", lambda im: np.asarray(im).astype(np.float32))
         _check_shape(raw.shape[:2], frame.camera, frame.depth_path, "depth_path")
         return np.where(raw > 0, raw * scale, np.inf).astype(np.float32)
+
+    def check_files(self, frames: list[Frame] | None = None) -> None:
+        """Decode every image, mask and depth map of `frames` (default: all), as training and
+        evaluation will: a truncated, unreadable or inverted file stops here, named, before long work.
+
+        Raises:
+            DatasetError: the first bad file (its path and field in the message).
+        """
+        frames = self.frames if frames is None else frames
+
+        def check(frame: Frame) -> None:
+            self.load_image(frame)
+            if frame.mask_path is not None:
+                self.load_mask(frame)
+            self.load_depth(frame)
+
+        with ThreadPoolExecutor(max_workers=4) as pool:
+            list(pool.map(check, frames))
 
     def config_info(self, config: int) -> dict[str, Any]:
         """What transforms.json's `configs` records about a configuration (simulated data: achieved
@@ -170,6 +214,95 @@ def _check_shape(hw: tuple[int, ...], camera: Camera, path: Path, key: str) -> N
         )
 
 
+def _read_image(path: Path, key: str, decode: Any) -> Any:
+    """`decode(im)` of the image at `path`; a DatasetError naming the file and field if it cannot be read
+    (missing, a folder, truncated, not an image: Pillow raises many kinds of error on corrupt data)."""
+    try:
+        with Image.open(path) as im:
+            if im.format == "PNG":
+                im.verify()  # chunk CRCs: a damaged PNG stops here instead of decoding to wrong pixels
+        with Image.open(path) as im:
+            return decode(im)
+    except DatasetError:
+        raise
+    except FileNotFoundError:
+        raise DatasetNotFoundError(f"{path}: {key}: file not found") from None
+    except IsADirectoryError:
+        raise DatasetError(f"{path}: {key}: is a folder, not an image") from None
+    except Exception as exc:  # noqa: BLE001 - OSError, SyntaxError, zlib.error, DecompressionBombError...
+        raise DatasetError(f"{path}: {key}: cannot read the image ({type(exc).__name__}: {exc})") from None
+
+
+def decode_mask(im: Image.Image, where: str) -> np.ndarray:
+    """A mask image -> (H, W) bool, True = robot, whatever its encoding:
+
+    - 0/255 (this format), 0/1 (common elsewhere), 0/65535 (16 bit): read exactly;
+    - soft masks (anti-aliased or probabilities over the full 0..255 / 0..65535 scale): robot where the
+      value is above half scale;
+    - grey, palette, RGB (the brightest channel) or the alpha channel when the colour is constant.
+
+    Raises:
+        DatasetError (naming `where`): values that fit none of these (e.g. labels 0/2, or a soft mask
+        that never reaches half scale), or a mask that looks inverted: more than half of the image
+        border is "robot" (the robot is in the middle of a view; masks must hold robot = 255 or 1).
+    """
+    a = _mask_values(im)
+    full = 255 if a.dtype == np.uint8 else (65535 if a.max(initial=0) > 255 else 255)
+    if a.dtype == np.uint8:
+        counts = np.bincount(a.ravel(), minlength=256)
+        present = np.flatnonzero(counts)
+    else:
+        present = np.unique(a)
+    top = float(present.max(initial=0))
+    if set(present.tolist()) <= {0, 1}:
+        mask = a == 1
+    elif set(present.tolist()) <= {0, full}:
+        mask = a == full
+    elif top > full / 2:
+        mask = a > full / 2
+    else:
+        raise DatasetError(
+            f"{where}: mask values {_value_list(present)} are neither 0/1, 0/{full} nor a soft mask over "
+            f"0..{full}; store robot = 255 (or 1), background = 0"
+        )
+    h, w = mask.shape
+    b = max(1, min(h, w) // 32)
+    border = np.concatenate([mask[:b].ravel(), mask[-b:].ravel(), mask[:, :b].ravel(), mask[:, -b:].ravel()])
+    share = float(border.mean()) if border.size else 0.0
+    if share > INVERTED_BORDER_SHARE:
+        raise DatasetError(
+            f"{where}: the mask looks inverted ({share:.0%} of the image border is robot); masks must "
+            "hold robot = 255 (or 1), background = 0"
+        )
+    return mask
+
+
+def _mask_values(im: Image.Image) -> np.ndarray:
+    """The one channel of a mask image that carries it: uint8, or uint16/int32 for 16-bit images."""
+    if im.mode == "1":
+        return np.asarray(im).astype(np.uint8)
+    if im.mode in ("I", "I;16", "I;16B", "I;16L", "I;16N"):
+        a = np.asarray(im)
+        if a.min(initial=0) < 0 or a.max(initial=0) > 65535:
+            raise ValueError(f"32-bit values {int(a.min())}..{int(a.max())} out of the 16-bit range")
+        return a.astype(np.int32)
+    if im.mode == "F":
+        a = np.asarray(im, dtype=np.float64)
+        a = a * 255.0 if a.max(initial=0.0) <= 1.0 else a
+        return np.clip(np.rint(a), 0, 255).astype(np.uint8)
+    rgba = np.asarray(im.convert("RGBA"))
+    colour = rgba[..., :3].max(axis=-1)
+    has_alpha = "A" in im.mode or "transparency" in im.info
+    if has_alpha and colour.min() == colour.max() and rgba[..., 3].min() != rgba[..., 3].max():
+        return np.ascontiguousarray(rgba[..., 3])
+    return np.ascontiguousarray(colour)
+
+
+def _value_list(values: np.ndarray, n: int = 6) -> str:
+    vals = [int(v) for v in values[:n]]
+    return "{" + ", ".join(map(str, vals)) + (", ...}" if len(values) > n else "}")
+
+
 def config_name(config: int) -> str:
     return f"c{config:03d}"
 
@@ -180,7 +313,20 @@ def view_name(config: int, view: int, n_views: int = 100) -> str:
 
 
 # ---------------------------------------------------------------- reading
+def _is_number(value: Any) -> bool:
+    """A JSON number: int or float, not a bool (JSON true / false) nor a string."""
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _all_numbers(value: Any) -> bool:
+    if isinstance(value, list):
+        return all(_all_numbers(v) for v in value)
+    return _is_number(value)
+
+
 def _finite_array(value: Any, where: str, shape: tuple[int | None, ...] | None = None) -> np.ndarray:
+    if not isinstance(value, list) or not _all_numbers(value):
+        raise DatasetError(f"{where}: not an array of numbers ({value!r:.80})")
     try:
         a = np.array(value, dtype=np.float64)
     except (TypeError, ValueError):
@@ -196,13 +342,56 @@ def _finite_array(value: Any, where: str, shape: tuple[int | None, ...] | None =
 
 
 def _image_size(path: Path, where: str) -> tuple[int, int]:
+    if path.is_dir():
+        raise DatasetError(f"{where}: {path} is a folder, not an image")
     if not path.is_file():
         raise DatasetNotFoundError(f"{where}: file not found: {path}")
     try:
         with Image.open(path) as im:  # reads the header only
             return im.size
-    except OSError as exc:
-        raise DatasetError(f"{where}: cannot read image {path} ({exc})") from None
+    except Exception as exc:  # noqa: BLE001 - Pillow raises many kinds of error on a corrupt header
+        raise DatasetError(f"{where}: cannot read image {path} ({type(exc).__name__}: {exc})") from None
+
+
+_NUMERIC_INTRINSICS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "k1", "k2", "p1", "p2")
+
+
+def _check_intrinsics(rec: dict[str, Any], defaults: dict[str, Any], where: str, tf_path: Path) -> None:
+    """Strict JSON types and ranges of the intrinsics a frame uses (its own or the top level's): the
+    camera itself would take "80", true or a negative size without a word."""
+    for key in _NUMERIC_INTRINSICS:
+        if key in rec:
+            value, at = rec[key], f"{where}.{key}"
+        elif key in defaults:
+            value, at = defaults[key], f"{tf_path}: {key}"
+        else:
+            continue
+        if not _is_number(value):
+            raise DatasetError(f"{at}: not a number ({value!r:.80})")
+        if not np.isfinite(value):
+            raise DatasetError(f"{at}: must be finite, got {value!r}")
+        if key in ("fl_x", "fl_y") and value <= 0:
+            raise DatasetError(f"{at}: focal length must be positive, got {value!r}")
+        if key in ("w", "h") and (value != int(value) or value < 1):
+            raise DatasetError(f"{at}: image size must be a positive integer, got {value!r}")
+    model = rec.get("camera_model", defaults.get("camera_model", "OPENCV"))
+    if not isinstance(model, str):
+        at = f"{where}.camera_model" if "camera_model" in rec else f"{tf_path}: camera_model"
+        raise DatasetError(f"{at}: not a string ({model!r:.80})")
+    pose = rec.get("transform_matrix")
+    if "transform_matrix" in rec and not (isinstance(pose, list) and _all_numbers(pose)):
+        raise DatasetError(f"{where}.transform_matrix: not a matrix of numbers ({pose!r:.80})")
+
+
+def _relative_path(rec: dict[str, Any], key: str, where: str, required: bool) -> str | None:
+    value = rec.get(key)
+    if value is None or (value == "" and not required):
+        if required:
+            raise DatasetError(f"{where}.{key}: missing")
+        return None
+    if not isinstance(value, str) or not value:
+        raise DatasetError(f"{where}.{key}: expected a file path (a non-empty string), got {value!r:.80}")
+    return value
 
 
 def load_dataset(root: str | os.PathLike[str], check_images: bool = True) -> Dataset:
@@ -219,6 +408,12 @@ def load_dataset(root: str | os.PathLike[str], check_images: bool = True) -> Dat
     root = Path(root)
     tf_path = root / "transforms.json"
     if not tf_path.is_file():
+        backups = leftover_temps(root, (".old",))
+        if not root.exists() and backups:
+            raise DatasetNotFoundError(
+                f"{root}: not found; an interrupted overwrite left the previous dataset in {backups[-1]} "
+                "(the next `softnerf simulate` into this place restores it, or rename it back)"
+            )
         raise DatasetNotFoundError(f"{tf_path}: transforms.json not found (is {root} a dataset folder?)")
     meta = read_json(tf_path)
     if not isinstance(meta, dict):
@@ -241,12 +436,19 @@ def load_dataset(root: str | os.PathLike[str], check_images: bool = True) -> Dat
         where = f"{tf_path}: frames[{i}]"
         if not isinstance(rec, dict):
             raise DatasetError(f"{where}: expected a JSON object")
-        if "file_path" not in rec:
-            raise DatasetError(f"{where}.file_path: missing")
+        file_rel = _relative_path(rec, "file_path", where, required=True)
+        mask_rel = _relative_path(rec, "mask_path", where, required=False)
+        depth_rel = _relative_path(rec, "depth_path", where, required=False)
+        _check_intrinsics(rec, defaults, where, tf_path)
         try:
             camera = Camera.from_dict(rec, defaults)
         except CameraError as exc:
             raise DatasetError(f"{where}.{exc}") from None
+        if not (0 <= camera.cx <= camera.width and 0 <= camera.cy <= camera.height):
+            raise DatasetError(
+                f"{where}: cx, cy: the principal point ({camera.cx:g}, {camera.cy:g}) lies outside the "
+                f"{camera.width}x{camera.height} image"
+            )
         if "cable_lengths" not in rec:
             raise DatasetError(f"{where}.cable_lengths: missing")
         lengths = _finite_array(rec["cable_lengths"], f"{where}.cable_lengths", (None,))
@@ -258,20 +460,22 @@ def load_dataset(root: str | os.PathLike[str], check_images: bool = True) -> Dat
                 "(cable_names / earlier frames)"
             )
         config = rec.get("config")
-        if isinstance(config, bool) or not isinstance(config, int):
-            raise DatasetError(f"{where}.config: missing or not an integer ({config!r})")
+        if isinstance(config, bool) or not isinstance(config, int) or config < 0:
+            raise DatasetError(f"{where}.config: missing or not an integer >= 0 ({config!r:.80})")
         split = rec.get("split")
-        if split not in SPLITS:
-            raise DatasetError(f"{where}.split: unknown split {split!r}; expected one of {', '.join(SPLITS)}")
+        if not isinstance(split, str) or split not in SPLITS:
+            raise DatasetError(
+                f"{where}.split: unknown split {split!r:.80}; expected one of {', '.join(SPLITS)}"
+            )
         if config in lengths_of_config:
             if not np.allclose(lengths_of_config[config], lengths, rtol=0.0, atol=1e-9):
                 raise DatasetError(f"{where}.cable_lengths: differ from earlier frames of config {config}")
         else:
             lengths_of_config[config] = lengths
 
-        image_path = root / str(rec["file_path"])
-        mask_path = root / str(rec["mask_path"]) if rec.get("mask_path") else None
-        depth_path = root / str(rec["depth_path"]) if rec.get("depth_path") else None
+        image_path = root / file_rel
+        mask_path = root / mask_rel if mask_rel is not None else None
+        depth_path = root / depth_rel if depth_rel is not None else None
         if check_images:
             for key, path in (
                 ("file_path", image_path),
@@ -296,6 +500,10 @@ def load_dataset(root: str | os.PathLike[str], check_images: bool = True) -> Dat
         )
         if np.any(length_range[:, 1] < length_range[:, 0]):
             raise DatasetError(f"{tf_path}: cable_length_range: a [min, max] pair has max < min")
+        if np.any(length_range <= 0):
+            raise DatasetError(f"{tf_path}: cable_length_range: cable lengths must be positive (metres)")
+        for frame in frames:
+            _check_in_range(frame, length_range, cable_names, tf_path)
     else:
         stacked = np.stack(list(lengths_of_config.values()))
         length_range = np.stack([stacked.min(axis=0), stacked.max(axis=0)], axis=1)
@@ -309,9 +517,52 @@ def load_dataset(root: str | os.PathLike[str], check_images: bool = True) -> Dat
             f"{tf_path}: scene_box: max corner must exceed min corner, got {scene_box.tolist()}"
         )
 
+    _check_meta(meta, tf_path)
     robot_path = root / "robot.json"
     robot = read_json(robot_path) if robot_path.is_file() else None
+    if robot is not None and not isinstance(robot, dict):
+        raise DatasetError(f"{robot_path}: top level must be a JSON object")
     return Dataset(root, frames, cable_names, length_range, scene_box, robot, meta)
+
+
+def _check_in_range(frame: Frame, length_range: np.ndarray, names: list[str], tf_path: Path) -> None:
+    """A frame's cable lengths must lie in the dataset's own cable_length_range (an error, as `softnerf
+    plan` refuses targets outside the robot's range: a model is normalised to that range)."""
+    lo, hi = length_range[:, 0], length_range[:, 1]
+    tol = CABLE_RANGE_TOLERANCE
+    bad = np.flatnonzero((frame.cable_lengths < lo - tol) | (frame.cable_lengths > hi + tol))
+    if bad.size:
+        k = int(bad[0])
+        raise DatasetError(
+            f"{tf_path}: frames[{frame.index}].cable_lengths: cable {k} ({names[k]}) = "
+            f"{frame.cable_lengths[k]:.6g} m is outside cable_length_range [{lo[k]:.6g}, {hi[k]:.6g}] m"
+        )
+
+
+def _check_meta(meta: dict[str, Any], tf_path: Path) -> None:
+    """The optional top-level fields the readers use later (configs, depth_unit_scale_factor)."""
+    if "configs" in meta:
+        configs = meta["configs"]
+        if not isinstance(configs, list):
+            raise DatasetError(f"{tf_path}: configs: expected a list of objects")
+        for i, record in enumerate(configs):
+            if not isinstance(record, dict):
+                raise DatasetError(f"{tf_path}: configs[{i}]: expected a JSON object")
+            cid = record.get("config")
+            if isinstance(cid, bool) or not isinstance(cid, int):
+                raise DatasetError(f"{tf_path}: configs[{i}].config: missing or not an integer ({cid!r:.80})")
+            mesh = record.get("mesh_path")
+            if mesh is not None and not isinstance(mesh, str):
+                raise DatasetError(f"{tf_path}: configs[{i}].mesh_path: expected a string ({mesh!r:.80})")
+    if "depth_unit_scale_factor" in meta:
+        scale = meta["depth_unit_scale_factor"]
+        if not _is_number(scale) or not np.isfinite(scale) or scale <= 0:
+            raise DatasetError(f"{tf_path}: depth_unit_scale_factor: expected a number > 0 ({scale!r:.80})")
+
+
+def transforms_fingerprint(root: str | os.PathLike[str]) -> str:
+    """The SHA-256 of a dataset's transforms.json: its identity for a run's --resume."""
+    return hashlib.sha256((Path(root) / "transforms.json").read_bytes()).hexdigest()
 
 
 # ---------------------------------------------------------------- writing
@@ -357,10 +608,51 @@ def read_json(path: Path, error: type[ValueError] = DatasetError) -> Any:
         raise error(f"{path}: not valid JSON ({exc})") from None
 
 
+def dataset_lock(out: str | os.PathLike[str]) -> Any:
+    """The exclusive lock of a dataset being written (`.NAME.lock` next to it), a context manager: a
+    second writer into the same place is refused, naming the holder's PID (see `hold_lock`)."""
+    out = Path(out)
+    return hold_lock(out.parent / f".{out.name}.lock", f"dataset {out}")
+
+
+def recover_target(out: str | os.PathLike[str]) -> list[str]:
+    """Tidy what a killed writer left next to `out`, saying so (a warning each); call it holding
+    `dataset_lock(out)`. A backup of an interrupted overwrite (`.NAME.XXXXXXXX.old`) is renamed back
+    to `out` if `out` is missing (the previous dataset is restored), else deleted; unfinished
+    `.NAME.XXXXXXXX.tmp` folders are deleted. Returns the messages."""
+    out = Path(out)
+    said = []
+    for backup in leftover_temps(out, (".old",)):
+        inner = backup / "data" if (backup / "data").is_dir() else backup  # older writers nested it
+        if not out.exists() and (inner / "transforms.json").is_file():
+            os.replace(inner, out)
+            fsync_dir(out.parent)
+            if inner is not backup:
+                shutil.rmtree(backup, ignore_errors=True)
+            said.append(
+                f"{out}: restored the previous dataset from {backup.name}, left by an interrupted overwrite"
+            )
+        else:
+            shutil.rmtree(backup, ignore_errors=True)
+            said.append(f"{out}: removed {backup.name}, the backup left by an interrupted overwrite")
+    for tmp in leftover_temps(out, (".tmp",)):
+        if tmp.is_dir():
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            tmp.unlink(missing_ok=True)
+        said.append(f"{out}: removed {tmp.name}, left unfinished by an interrupted run")
+    for message in said:
+        log.warning("%s", message)
+    return said
+
+
 class DatasetWriter:
     """Writes a dataset into a temporary folder next to `out`, then renames it into place.
 
-    Use as a context manager; on an exception the temporary folder is removed and `out` is untouched::
+    Holds `dataset_lock(out)` from `with` to the commit; a second writer into the same place is
+    refused. On construction it tidies what a killed writer left there (`recover_target`), then checks
+    the target. Use as a context manager; on an exception the temporary folder is removed and `out` is
+    untouched::
 
         with DatasetWriter(out, cable_names=..., cable_length_range=..., scene_box=...) as w:
             w.add_frame(camera=cam, cable_lengths=l, config=0, split="train", view=0, image=rgb, mask=m)
@@ -396,13 +688,22 @@ class DatasetWriter:
         self.frames: list[dict[str, Any]] = []
         self.configs: dict[int, dict[str, Any]] = {}
         self.tmp: Path | None = None
+        self._lock = ExitStack()
         check_target(self.out, overwrite)
+        check_writable(self.out.parent, "folder")
+        with dataset_lock(self.out):
+            recover_target(self.out)
+            check_target(self.out, overwrite)
 
     def __enter__(self) -> DatasetWriter:
-        self.out.parent.mkdir(parents=True, exist_ok=True)
-        self.tmp = Path(tempfile.mkdtemp(prefix=f".{self.out.name}.", suffix=".tmp", dir=self.out.parent))
-        for sub in ("images", "masks"):
-            (self.tmp / sub).mkdir()
+        self._lock.enter_context(dataset_lock(self.out))
+        try:
+            self.tmp = make_temp_dir(self.out)
+            for sub in ("images", "masks"):
+                (self.tmp / sub).mkdir()
+        except BaseException:
+            self.abort()
+            raise
         return self
 
     def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
@@ -524,19 +825,26 @@ class DatasetWriter:
     def commit(self) -> Path:
         """Write transforms.json and move the folder into place (replacing `out` if overwrite)."""
         root = self._root()
-        if not self.frames:
+        try:
+            if not self.frames:
+                raise ValueError("frames: the dataset has no frames")
+            write_compact_json(root / "transforms.json", self.transforms())
+            fsync_tree(root)
+            fault_point("dataset.commit")
+            check_target(self.out, self.overwrite)
+            move_into_place(root, self.out)
+        except BaseException:
             self.abort()
-            raise ValueError("frames: the dataset has no frames")
-        write_compact_json(root / "transforms.json", self.transforms())
-        check_target(self.out, self.overwrite)
-        move_into_place(root, self.out)
+            raise
         self.tmp = None
+        self._lock.close()
         return self.out
 
     def abort(self) -> None:
         if self.tmp is not None:
             shutil.rmtree(self.tmp, ignore_errors=True)
             self.tmp = None
+        self._lock.close()
 
 
 def check_target(
@@ -545,6 +853,11 @@ def check_target(
     """Refuse an existing `out` unless overwrite, and even then anything but an empty folder or a folder
     holding `marker` (a `kind`): an arbitrary folder, or a file, is never replaced."""
     out = Path(out)
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise NotADirectoryError(errno.ENOTDIR, "is a file, not a folder", str(parent))
+            break
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out}: already exists (pass overwrite=True / --overwrite to replace it)")
     if out.exists() and not out.is_dir():
@@ -553,13 +866,36 @@ def check_target(
         raise FileExistsError(f"{out}: exists and is not a {kind} (no {marker}); not replacing it")
 
 
+def fsync_tree(root: Path) -> None:
+    """Flush every file and folder under `root` to the disk (before it is renamed into place)."""
+    files, folders = [], [Path(root)]
+    for dirpath, dirnames, filenames in os.walk(root):
+        files += [Path(dirpath) / f for f in filenames]
+        folders += [Path(dirpath) / d for d in dirnames]
+    with ThreadPoolExecutor(max_workers=8) as pool:
+        list(pool.map(fsync_file, files))
+    for folder in folders:
+        fsync_dir(folder)
+
+
 def move_into_place(tmp: Path, out: Path) -> None:
-    """Rename the finished folder `tmp` to `out`; an existing `out` is moved aside first, then removed."""
-    out = Path(out)
-    old = None
+    """Rename the finished folder `tmp` to `out`, crash-safe. An existing `out` is first renamed to a
+    backup next to it (`.NAME.XXXXXXXX.old`), then `tmp` is renamed in, then the backup deleted: a crash
+    between the renames leaves the backup, which `recover_target` restores (fault point
+    `dataset.swap` sits there)."""
+    tmp, out = Path(tmp), Path(out)
+    backup = None
     if out.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
-        os.replace(out, old / "data")
-    os.replace(tmp, out)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+        backup = temp_name(out, ".old")
+        os.replace(out, backup)
+        fsync_dir(out.parent)
+        fault_point("dataset.swap")
+    try:
+        os.replace(tmp, out)
+    except BaseException:
+        if backup is not None and not out.exists():
+            os.replace(backup, out)
+        raise
+    fsync_dir(out.parent)
+    if backup is not None:
+        shutil.rmtree(backup, ignore_errors=True)

@@ -5,6 +5,10 @@ some signals held out for testing, masks from the distinct greys of robot and ba
 lengths are drawn quasi-randomly (scrambled Halton) over the whole cable-length range; everything is
 deterministic for a seed. `SimulateConfig` is the one description of a run, for `simulate_dataset` and
 for `softnerf simulate`.
+
+A run holds the dataset's lock from start to commit (a second run into the same place is refused), its
+render workers die with it (even on SIGKILL), and what a killed run left there is tidied, with a
+warning, by the next run into the same place (`softnerf.data.dataset.recover_target`).
 """
 
 from __future__ import annotations
@@ -24,9 +28,18 @@ from scipy.stats import qmc
 from tqdm import tqdm
 
 from softnerf.data.cameras import Camera, camera_rig, rig_radius_for_box
-from softnerf.data.dataset import DatasetWriter, check_target, encode_depth, encode_mask, view_name, write_png
+from softnerf.data.dataset import (
+    DatasetWriter,
+    check_target,
+    dataset_lock,
+    encode_depth,
+    encode_mask,
+    view_name,
+    write_png,
+)
 from softnerf.data.raycast import RayCaster, make_backdrop, robot_surface
 from softnerf.robot import TrunkSpec, simulate_shapes, workspace_box
+from softnerf.utils import check_writable, die_with_parent, fault_point
 
 Preset = Literal["paper", "fast", "tiny"]
 """The project's preset names (as softnerf.config's): the paper's scale, a 2-core CPU, tests."""
@@ -225,11 +238,18 @@ def simulate_dataset(
         cfg = dataclasses.replace(config, **fields) if fields else config
     else:
         cfg = SimulateConfig(out=Path(config), **fields)
+    out = cfg.out
+    check_target(out, cfg.overwrite)
+    check_writable(out.parent, "folder")
+    with dataset_lock(out):  # from the first check to the commit: one writer per place
+        return _simulate_locked(cfg, spec, progress)
+
+
+def _simulate_locked(cfg: SimulateConfig, spec: TrunkSpec | None, progress: bool) -> Path:
     sizes = cfg.sizes()
     n_configs, n_views, res, n_test = sizes.configs, sizes.views, sizes.resolution, sizes.test_configs
     damage, depth, backdrop = cfg.damage, cfg.depth, cfg.backdrop
     out = cfg.out
-    check_target(out, cfg.overwrite)
     workers = min(2, os.cpu_count() or 1) if cfg.workers is None else max(1, cfg.workers)
 
     intact = TrunkSpec() if spec is None else spec
@@ -244,7 +264,6 @@ def simulate_dataset(
     cameras, radius = dataset_cameras(scene_box, n_views, res)
     names = [[view_name(c, v, n_views) for v in range(n_views)] for c in range(n_configs)]
 
-    shapes = simulate_shapes(spec, lengths - offset, workers=workers, progress=progress)
     settings = {
         "preset": cfg.preset,
         "configs": n_configs,
@@ -266,7 +285,8 @@ def simulate_dataset(
         scene_box=scene_box,
         overwrite=cfg.overwrite,
         meta={"source": "simulation", "simulation": settings},
-    )
+    )  # tidies what a killed run left at `out` (and says so), then checks the target again
+    shapes = simulate_shapes(spec, lengths - offset, workers=workers, progress=progress)
     with writer:
         if depth:
             writer.path("depth").mkdir()
@@ -335,11 +355,17 @@ def _run_jobs(jobs: list[_RenderJob], workers: int, progress: bool) -> list[list
             for job in jobs:
                 results.append(_render_config(job))
                 bar.update()
+                fault_point("simulate.render")
         else:
-            with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
+            # the workers die with this process, even when it is killed (else they go on writing
+            # into the temporary folder, then block forever)
+            with ProcessPoolExecutor(
+                max_workers=min(workers, len(jobs)), initializer=die_with_parent, initargs=(os.getpid(),)
+            ) as pool:
                 for counts in pool.map(_render_config, jobs):
                     results.append(counts)
                     bar.update()
+                    fault_point("simulate.render")
     finally:
         bar.close()
     return results

@@ -1,18 +1,30 @@
-"""CLI commands of the evaluation stage: `softnerf eval`, `softnerf mesh` and `softnerf render`."""
+"""CLI commands of the evaluation stage: `softnerf eval`, `softnerf mesh` and `softnerf render`.
+
+Outputs are checked as writable before the model is loaded. `eval` decodes the split's images and masks
+first, then writes into a hidden temporary folder renamed into place at the end (under a lock, the
+previous output kept until then): a failed or killed evaluation leaves no partial folder, and the next
+one tidies what a killed one left, saying so.
+"""
 
 from __future__ import annotations
 
+import errno
+import logging
+import shutil
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 from PIL import Image
 
-from softnerf.data import load_dataset
+from softnerf.data import Dataset, load_dataset
+from softnerf.data.dataset import check_target, dataset_lock, fsync_tree, move_into_place, recover_target
 from softnerf.eval.evaluate import evaluate as evaluate_model
 from softnerf.eval.plots import model_image, save_png, scaled_camera, side_by_side
 from softnerf.model import SelfModel
-from softnerf.utils import atomic_write
+from softnerf.utils import atomic_write, check_writable, make_temp_dir
+
+log = logging.getLogger(__name__)
 
 
 def _check_run(run: Path) -> None:
@@ -51,10 +63,24 @@ def evaluate(
         raise FileNotFoundError(f"{data}: dataset folder not found")
     if resolution < 2:
         raise ValueError(f"--resolution: need at least 2, got {resolution}")
+    target = Path(out) if out is not None else Path(run) / f"eval_{split}"
+    # before any long work: a writable place, and never replace a folder that is not an evaluation's
+    check_target(target, overwrite=True, marker="metrics.json", kind="metrics folder")
+    check_writable(target.parent, "folder")
     model = SelfModel.load(run, device=device)
     dataset = load_dataset(data)
-    target = Path(out) if out is not None else Path(run) / f"eval_{split}"
-    evaluate_model(model, dataset, split=split, resolution=resolution, out=target, views=views)
+    if isinstance(dataset, Dataset):  # a truncated image or mask stops here, named, before any output
+        dataset.check_files(dataset.split(split))
+    with dataset_lock(target):
+        recover_target(target)
+        tmp = make_temp_dir(target)
+        try:
+            evaluate_model(model, dataset, split=split, resolution=resolution, out=tmp, views=views)
+            fsync_tree(tmp)
+            move_into_place(tmp, target)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
     print(f"wrote {target / 'metrics.json'} and the predicted meshes under {target / 'meshes'}")
 
 
@@ -73,20 +99,44 @@ def mesh(
 
     _check_run(run)
     out = Path(out)
+    if out.is_dir():
+        raise IsADirectoryError(errno.EISDIR, "--out is a folder; give a .ply file name", str(out))
     if out.suffix.lower() != ".ply":
         raise ValueError(f"--out: expected a .ply file name, got {out}")
     if not cables:
         raise ValueError("--cables: give one length per cable (metres)")
     if resolution < 2:
         raise ValueError(f"--resolution: need at least 2, got {resolution}")
+    check_writable(out, "file")  # before the model is loaded and meshed
     model = SelfModel.load(run, device=device)
-    surface = model.mesh(np.asarray(cables, dtype=np.float64), resolution=resolution)
+    lengths = np.asarray(cables, dtype=np.float64)
+    n_cables = getattr(model, "num_cables", len(lengths))
+    if lengths.shape != (n_cables,) or not np.all(np.isfinite(lengths)):
+        raise ValueError(f"--cables: the model has {n_cables} cables, got {list(cables)}")
+    if hasattr(model, "cable_length_range"):
+        warn_if_extrapolating(model, lengths)
+    surface = model.mesh(lengths, resolution=resolution)
     if surface is None or len(surface.faces) == 0:
         raise ValueError(
             f"--cables {list(cables)}: the model predicts no surface in its bounds; nothing written"
         )
     atomic_write(out, lambda p: surface.export(p, file_type="ply"))
     print(f"wrote {out} ({len(surface.vertices)} vertices, {len(surface.faces)} faces)")
+
+
+def warn_if_extrapolating(model: SelfModel, lengths: np.ndarray) -> bool:
+    """Warn (and return True) when cable lengths lie outside the range the model was trained on: its
+    shape there is an extrapolation. (`softnerf plan` refuses targets outside the robot's range, and a
+    dataset's frames must lie inside its own cable_length_range.)"""
+    lo, hi = model.cable_length_range[:, 0], model.cable_length_range[:, 1]
+    bad = np.flatnonzero((lengths < lo - 1e-9) | (lengths > hi + 1e-9))
+    for i in bad.tolist():
+        log.warning(
+            "--cables: cable %d = %.4f m is outside the model's training range [%.4f, %.4f] m; the model "
+            "extrapolates there, the shape is a guess",
+            i, lengths[i], lo[i], hi[i],
+        )  # fmt: skip
+    return bool(bad.size)
 
 
 def render(
@@ -119,6 +169,7 @@ def render(
     out = Path(out)
     if out.suffix.lower() != ".png":
         raise ValueError(f"--out: expected a .png file name, got {out}")
+    check_writable(out, "file")
     if not Path(data).exists():
         raise FileNotFoundError(f"{data}: dataset folder not found")
     dataset = load_dataset(data)

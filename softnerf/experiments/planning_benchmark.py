@@ -34,7 +34,7 @@ from softnerf.tasks.planning import (
     plan,
     query_points,
 )
-from softnerf.utils import atomic_write, atomic_write_text, setup_cpu, write_json
+from softnerf.utils import atomic_write, atomic_write_text, check_writable, setup_cpu, write_json
 
 
 class Simulator:
@@ -382,6 +382,11 @@ def plan_command(
     check_run(run)
     if (target_cables is None) == (target_centerline is None):
         raise ValueError("give exactly one target: --target-cables L1 L2 ... or --target-centerline FILE")
+    if figure is None and json is not None:
+        figure = Path(json).with_suffix(".png")
+    for output in (json, figure):  # before the planning, not after it
+        if output is not None:
+            check_writable(Path(output), "file")
     model = SelfModel.load(run, device=device)
     spec = robot_spec(run, robot)
     target_info: dict[str, Any] = {}
@@ -410,8 +415,6 @@ def plan_command(
     else:
         target = load_centerline(target_centerline)
         target_info = {"target_source": str(target_centerline)}
-    if figure is None and json is not None:
-        figure = Path(json).with_suffix(".png")
     simulator = Simulator(spec) if check and spec is not None else None
     _, report = plan_and_check(model, target, simulator, config, figure, title=str(run))
     report = {**target_info, "run": str(run), **report}

@@ -8,6 +8,7 @@ import torch
 from torch import nn
 
 from softnerf.config import HashGridConfig
+from softnerf.model import hash_kernel
 
 # Instant-NGP's spatial hash: x * 1 xor y * 2654435761 xor z * 805459861 (mod T)
 _PRIMES = (1, 2654435761, 805459861)
@@ -25,11 +26,17 @@ class HashGrid(nn.Module):
     (res + 1)^3 corners fit the table is indexed densely (no collisions); finer levels are hashed. The 8
     corner features are blended trilinearly and the levels concatenated: F_g(x), of size L * F.
     `set_active_levels(k)` zeroes levels k.. for coarse-to-fine training.
+
+    On CPU tensors the encoding runs through a fused C++ kernel (softnerf.model.hash_kernel: forward,
+    backward and the Eikonal term's double backward), built on first use; `kernel` ("auto", "off", "on";
+    None: $SOFTNERF_HASH_KERNEL, default "auto") chooses, and "off" or a failed build gives the
+    pure-PyTorch path below, which is also what CUDA tensors take. Both compute the same maths.
     """
 
-    def __init__(self, cfg: HashGridConfig):
+    def __init__(self, cfg: HashGridConfig, kernel: str | None = None):
         super().__init__()
         self.cfg = cfg
+        self.kernel = kernel
         L = cfg.n_levels
         growth = level_growth(cfg)
         table = 2**cfg.log2_table_size
@@ -55,6 +62,10 @@ class HashGrid(nn.Module):
         )
         self.output_dim = L * cfg.features_per_level
         self.resolution_list = resolutions
+        self.layout = hash_kernel.GridLayout(
+            tuple(resolutions), tuple(sizes), tuple(offsets[:-1]), tuple(int(d) for d in dense)
+        )
+        self._kernel_layout_ok = hash_kernel.supports_layout(self.layout)
 
     @property
     def n_levels(self) -> int:
@@ -69,8 +80,21 @@ class HashGrid(nn.Module):
     def active_levels(self) -> int:
         return int(self.level_mask.sum().item())
 
+    def uses_kernel(self, x: torch.Tensor) -> bool:
+        """Whether `forward(x)` takes the fused CPU kernel."""
+        mode = hash_kernel.kernel_mode(self.kernel)
+        if mode == "off" or not hash_kernel.supports(x, self.table) or not self._kernel_layout_ok:
+            return False
+        return hash_kernel.available(required=mode == "on")
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (N, 3) in [0, 1] -> F_g(x): (N, L * F)."""
+        if self.uses_kernel(x):
+            return hash_kernel.hash_grid(x, self.table, self.layout, self.level_mask, self.active_levels)
+        return self.forward_torch(x)
+
+    def forward_torch(self, x: torch.Tensor) -> torch.Tensor:
+        """The pure-PyTorch encoding (any device; the kernel's reference)."""
         active = self.active_levels
         scaled = x[:, None, :].clamp(0.0, 1.0) * self.resolutions[None, :active, None]  # (N, L, 3)
         base = torch.floor(scaled).detach()

@@ -247,7 +247,7 @@ class SelfModel:
             for i in range(0, n, chunk):
                 px = pixels[i : i + chunk].to(dev)
                 o, d = pixel_rays(c2w.expand(px.shape[0], 4, 4), K.expand(px.shape[0], 4), px)
-                out = self.net.render_inference(o, d, f_k, with_rgb=with_rgb, bound=box)
+                out = self.net.render_inference(o, d, f_k, with_rgb=with_rgb, box=box)
                 for k in keys:
                     outs[k].append(out[k])
         return {k: torch.cat(v, dim=0) for k, v in outs.items()}

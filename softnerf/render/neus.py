@@ -16,6 +16,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
+from torch import Tensor
 
 from softnerf.config import RenderConfig
 
@@ -136,13 +137,13 @@ def _uniform(near: torch.Tensor, far: torch.Tensor, n: int) -> torch.Tensor:
 
 def sample_along_rays(
     sdf_fn: SDFFn,
-    rays_o: torch.Tensor,
-    rays_d: torch.Tensor,
-    near: torch.Tensor,
-    far: torch.Tensor,
+    rays_o: Tensor,
+    rays_d: Tensor,
+    near: Tensor,
+    far: Tensor,
     cfg: RenderConfig,
     training: bool,
-) -> torch.Tensor:
+) -> Tensor:
     """Q uniform distances in [near, far] (jittered while training) plus Q importance distances from
     `up_sample_steps` NeuS steps at inv_s = 64 * 2^i. Returns sorted distances (R, S).
 
@@ -170,13 +171,8 @@ def sample_along_rays(
 
 @torch.no_grad()
 def search_samples(
-    sdf_fn: SDFFn,
-    rays_o: torch.Tensor,
-    rays_d: torch.Tensor,
-    near: torch.Tensor,
-    far: torch.Tensor,
-    cfg: RenderConfig,
-) -> tuple[torch.Tensor, torch.Tensor]:
+    sdf_fn: SDFFn, rays_o: Tensor, rays_d: Tensor, near: Tensor, far: Tensor, cfg: RenderConfig
+) -> tuple[Tensor, Tensor]:
     """Inference: the Q uniform distances plus the Q importance distances of the NeuS steps (as
     `sample_along_rays` without jitter), all kept and sorted, with the SDF at each. Every value the
     search computes is used, so a render needs no second pass over the samples."""

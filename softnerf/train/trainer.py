@@ -8,13 +8,25 @@ Schedule (all in `TrainConfig`):
   drawn from its error-map PDF plus `rays_per_image - n_error_rays` drawn uniformly (64 + 192 in the paper);
 - hash levels switched on coarse to fine: start_levels, one more every level_every iterations;
 - Adam, linear warm-up then cosine decay of the learning rates; NeuS cos-annealing over cos_anneal_iters.
+
+A run folder is crash-safe: `train_run` holds RUN/.lock (a second training into it is refused, naming
+the holder's PID); checkpoints are written atomically, the one before kept as checkpoints/prev.pt;
+log.csv rows are appended whole and flushed, and a resume drops torn rows and rows newer than its
+checkpoint; RUN/dataset.json records the dataset's path and the SHA-256 of its transforms.json, which
+--resume checks. Fault points (`softnerf.utils.fault_point`): train.step, train.log, train.checkpoint,
+write.last.pt.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import json
+import logging
 import math
+import os
+import re
+import shutil
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -27,12 +39,26 @@ from tqdm import tqdm
 
 from softnerf.config import Config
 from softnerf.data import load_dataset
+from softnerf.data.dataset import transforms_fingerprint
 from softnerf.data.labelled import configs_with_meshes, labelled_points
 from softnerf.model.losses import psnr
+from softnerf.model.methods import RayOptions
 from softnerf.model.selfmodel import SelfModel
 from softnerf.render.rays import pixel_rays
 from softnerf.train.samplers import ErrorGuidedPixelSampler, UniformPixelSampler
-from softnerf.utils import atomic_write, atomic_write_text, resolve_device, setup_cpu
+from softnerf.utils import (
+    atomic_write,
+    atomic_write_text,
+    check_writable,
+    fault_point,
+    fsync_dir,
+    hold_lock,
+    resolve_device,
+    setup_cpu,
+    temp_name,
+)
+
+log = logging.getLogger(__name__)
 
 LOG_FIELDS = [
     "iter",
@@ -202,10 +228,8 @@ class Trainer:
 
         batch = self.sample_batch(it)
         f_k = self.net.kinematic_features(batch["cables"])  # F_k(A), one per ray
-        out = self.net.render_rays(
-            batch["rays_o"], batch["rays_d"], f_k, training=True,
-            cos_anneal_ratio=min(1.0, it / max(1, t.cos_anneal_iters)), gradient=t.eikonal, fd_eps=t.fd_eps,
-        )  # fmt: skip
+        options = RayOptions(min(1.0, it / max(1, t.cos_anneal_iters)), t.eikonal, t.fd_eps)
+        out = self.net.render_rays(batch["rays_o"], batch["rays_d"], f_k, training=True, options=options)
         terms = self.net.losses(out, batch, t)
         loss = sum(weight * value for weight, value in terms.values())  # Eq. 9 for SoftNeRF
         self.optimizer.zero_grad(set_to_none=True)
@@ -270,13 +294,28 @@ class Trainer:
         }
 
     def save_checkpoint(self) -> None:
+        """checkpoints/last.pt, atomically; the one it replaces is kept as checkpoints/prev.pt."""
         if self.out is None:
             return
         state = self.state()
-        atomic_write(self.out / "checkpoints" / "last.pt", lambda tmp: torch.save(state, tmp))
+        last, prev = self.out / "checkpoints" / "last.pt", self.out / "checkpoints" / "prev.pt"
+        if last.exists():
+            link = temp_name(prev)
+            try:
+                os.link(last, link)  # prev.pt: the same file, no copy
+            except OSError:
+                shutil.copy2(last, link)
+            os.replace(link, prev)
+            link.unlink(missing_ok=True)  # rename() does nothing when prev.pt already is that file
+            fsync_dir(prev.parent)
+        fault_point("train.checkpoint")
+        atomic_write(last, lambda tmp: torch.save(state, tmp))
 
     def load_checkpoint(self, path: Path) -> None:
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        self.load_state(torch.load(path, map_location="cpu", weights_only=False))
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        """Continue from a `state()` (a checkpoint's contents)."""
         self.net.load_state_dict(state["model"]["state_dict"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.iteration = int(state["iteration"])
@@ -298,6 +337,7 @@ class Trainer:
             t0 = time.perf_counter()  # elapsed counts the steps and the error-map renders
             self.maybe_refresh_error_maps()
             stats = self.step()
+            fault_point("train.step")
             self.elapsed += time.perf_counter() - t0
             acc.append(stats)
             bar.update(1)
@@ -316,7 +356,8 @@ class Trainer:
         bar.close()
         self.net.eval()
         if self.out is not None:
-            self.save_checkpoint()
+            if self.iteration % t.checkpoint_every != 0:  # else just saved: prev.pt stays the one before
+                self.save_checkpoint()
             self.model.meta.update({"iterations": self.iteration, "train_seconds": self.elapsed})
             self.model.save(self.out / "model.pt")
         return self.model
@@ -334,25 +375,128 @@ class Trainer:
 
     @staticmethod
     def _append_log(path: Path, row: dict) -> None:
-        new = not path.exists()
+        """One whole row (and the header first, into a new or empty file), written at once and flushed
+        to the disk: a crash leaves at most a torn last line, which `_trim_log` drops on resume."""
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, fieldnames=LOG_FIELDS, lineterminator="\n")
+        if not path.exists() or path.stat().st_size == 0:
+            writer.writeheader()
+        writer.writerow(row)
+        fault_point("train.log")
         with path.open("a", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=LOG_FIELDS)
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
+            fh.write(buf.getvalue())
+            fh.flush()
+            os.fsync(fh.fileno())
 
     def _trim_log(self, path: Path) -> None:
-        """On resume, drop log rows written after the checkpoint we resume from."""
+        """On resume, keep the log rows up to the checkpoint we resume from: rows written after it are
+        done again, and a torn row (a crash mid-write: too few fields, a number cut short, no line end)
+        is dropped, with a warning."""
         if not path.exists():
             return
-        with path.open() as fh:
-            rows = [r for r in csv.DictReader(fh) if int(r["iter"]) <= self.iteration]
-        text = (
-            ",".join(LOG_FIELDS)
-            + "\n"
-            + "".join(",".join(str(r[k]) for k in LOG_FIELDS) + "\n" for r in rows)
+        text = path.read_text(errors="replace")
+        lines = text.split("\n")
+        complete, tail = lines[:-1], lines[-1]  # a last line without its line end is torn
+        rows, torn = [], int(bool(tail.strip()))
+        for line in complete[1:] if complete and complete[0].strip() == ",".join(LOG_FIELDS) else complete:
+            row = _parse_log_row(line)
+            if row is None:
+                torn += int(bool(line.strip()))
+            elif row[0] <= self.iteration:
+                rows.append(line)
+        if torn:
+            log.warning("%s: dropped %d torn row(s) left by an interrupted run", path, torn)
+        atomic_write_text(path, "".join(f"{line}\n" for line in [",".join(LOG_FIELDS), *rows]))
+
+
+def _parse_log_row(line: str) -> tuple[int, ...] | None:
+    """(iter,) of a whole log.csv row, None for a torn or foreign one."""
+    fields = line.split(",")
+    if len(fields) != len(LOG_FIELDS):
+        return None
+    try:
+        values = [float(v) for v in fields]
+        return (int(fields[0]),) if values else None
+    except ValueError:
+        return None
+
+
+_LEFTOVER = re.compile(r"\..+\.[A-Za-z0-9_]{8}\.tmp")  # atomic_write's temporaries (softnerf.utils.temp_name)
+RUN_LOCK = ".lock"
+
+
+def _leftovers(out: Path) -> list[Path]:
+    """The temporary files a killed run left in a run folder (RUN/, RUN/checkpoints/)."""
+    found = []
+    for folder in (out, out / "checkpoints"):
+        if folder.is_dir():
+            found += [p for p in sorted(folder.iterdir()) if p.is_file() and _LEFTOVER.fullmatch(p.name)]
+    return found
+
+
+def _remove_leftovers(out: Path) -> None:
+    """Delete what `_leftovers` finds, saying so; holding the run's lock."""
+    for entry in _leftovers(out):
+        entry.unlink()
+        log.warning("%s: removed %s, left unfinished by an interrupted run", entry.parent, entry.name)
+
+
+def _read_checkpoint(ckpt: Path) -> dict[str, Any]:
+    """A training checkpoint's contents; a ValueError naming it, and offering checkpoints/prev.pt, if it
+    cannot be read (truncated, corrupt, not a checkpoint)."""
+    try:
+        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+        if not isinstance(state, dict) or not {"model", "optimizer", "iteration"} <= set(state):
+            raise ValueError("not a training checkpoint")
+        return state
+    except Exception as exc:  # noqa: BLE001 - torch raises many kinds of error on a damaged file
+        reason = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+    prev = ckpt.parent / "prev.pt"
+    offer = f"no previous checkpoint ({prev}) to go back to; start a new run"
+    if prev.is_file() and prev != ckpt:
+        try:
+            it = int(torch.load(prev, map_location="cpu", weights_only=False)["iteration"])
+            offer = f"the previous checkpoint is intact (iteration {it}): `mv {prev} {ckpt}`, then --resume"
+        except Exception:  # noqa: BLE001
+            offer = f"the previous checkpoint {prev} cannot be read either; start a new run"
+    raise ValueError(f"{ckpt}: cannot be read, truncated or corrupt ({reason}); {offer}")
+
+
+def _check_same_dataset(out: Path, data: Path, fingerprint: str) -> None:
+    """--resume: the dataset must be the run's own (RUN/dataset.json: its path and transforms.json's
+    SHA-256). Another content is refused, naming both; the same content at another path (a moved
+    dataset) is accepted with a warning."""
+    record_path = out / "dataset.json"
+    if not record_path.is_file():
+        log.warning("%s: missing; cannot check that --data %s is the run's dataset", record_path, data)
+        return
+    try:
+        record = json.loads(record_path.read_text())
+        old_path, old_fp = str(record["data"]), record.get("transforms_sha256")
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{record_path}: cannot be read ({exc})") from None
+    new_path = str(Path(data).resolve())
+    if old_fp is None:
+        if old_path != new_path:
+            raise ValueError(
+                f"{record_path}: the run was trained on {old_path}, not --data {new_path}; resume with "
+                f"--data {old_path}"
+            )
+        log.warning(
+            "%s: records no fingerprint of the dataset (an older run); path checked only", record_path
         )
-        atomic_write_text(path, text)
+        return
+    if old_fp != fingerprint:
+        what = "has changed since" if old_path == new_path else f"is not {old_path}, the dataset of"
+        raise ValueError(
+            f"{record_path}: --data {new_path} {what} the run (transforms.json SHA-256 {fingerprint[:12]} "
+            f"now, {old_fp[:12]} in the run); resume with the run's own dataset, or start a new run"
+        )
+    if old_path != new_path:
+        log.warning(
+            "%s: the run was trained on %s; --data %s has the same transforms.json, continuing",
+            record_path, old_path, new_path,
+        )  # fmt: skip
 
 
 def train_run(
@@ -363,32 +507,71 @@ def train_run(
     resume: bool = False,
     progress: bool = True,
 ) -> SelfModel:
-    """Train into a run folder: RUN/config.json, RUN/log.csv, RUN/checkpoints/last.pt, RUN/model.pt,
-    RUN/summary.json. Refuses to overwrite a run; `resume` continues its last checkpoint."""
+    """Train into a run folder: RUN/config.json, RUN/dataset.json, RUN/log.csv, RUN/checkpoints/last.pt
+    (and prev.pt), RUN/model.pt, RUN/summary.json. Refuses to overwrite a run; `resume` continues its
+    last checkpoint (the same config and dataset required). Holds RUN/.lock throughout: a second
+    training into the same folder is refused, naming the holder's PID."""
     out = Path(out)
-    dataset = load_dataset(data)
     ckpt = out / "checkpoints" / "last.pt"
     cfg_path = out / "config.json"
-    if resume:
-        if not ckpt.exists():
-            raise FileNotFoundError(f"{ckpt}: nothing to resume (no checkpoint in this run folder)")
-        saved = Config.load(cfg_path)
-        if saved.to_dict() != config.to_dict():
-            diff = _config_diff(saved.to_dict(), config.to_dict())
-            raise ValueError(
-                f"{cfg_path}: the run was made with another config ({diff}); resume with the same options"
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"{out}: --out exists and is not a folder")
+    if resume and not (ckpt.exists() or cfg_path.exists()):
+        raise FileNotFoundError(f"{ckpt}: nothing to resume (no checkpoint in this run folder)")
+    dataset = load_dataset(data)  # cheap (headers only), and nothing created yet if it fails
+    fingerprint = transforms_fingerprint(data)
+    created = not out.exists()
+    check_writable(out, "folder")  # before any long work: read-only, under a file, ...
+    with hold_lock(out / RUN_LOCK, f"run folder {out}"):
+        try:
+            state = _prepare_run(out, data, config, resume, fingerprint)
+            trainer = Trainer(config, dataset, out=out, device=device, progress=progress)
+        except BaseException:
+            if created and {p.name for p in out.iterdir()} <= {RUN_LOCK}:
+                (out / RUN_LOCK).unlink(missing_ok=True)
+                out.rmdir()  # a refused fresh run leaves nothing behind
+            raise
+        if state is not None:
+            trainer.load_state(state)
+        if not resume:
+            config.save(cfg_path)
+        if not resume or not (out / "dataset.json").exists():
+            atomic_write_text(
+                out / "dataset.json",
+                json.dumps({"data": str(Path(data).resolve()), "transforms_sha256": fingerprint}, indent=2),
             )
-    elif out.exists() and any(out.iterdir()):
-        raise FileExistsError(f"{out}: run folder exists and is not empty; use --resume or another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    trainer = Trainer(config, dataset, out=out, device=device, progress=progress)
-    if resume:
-        trainer.load_checkpoint(ckpt)
-    else:
-        config.save(cfg_path)
-        atomic_write_text(out / "dataset.json", json.dumps({"data": str(Path(data).resolve())}, indent=2))
-    trainer.train()
-    return finish_run(trainer, dataset)
+        trainer.train()
+        return finish_run(trainer, dataset)
+
+
+def _prepare_run(
+    out: Path, data: Path, config: Config, resume: bool, fingerprint: str
+) -> dict[str, Any] | None:
+    """The checks of a run folder under its lock; the checkpoint to continue from (None: from the start)."""
+    ckpt = out / "checkpoints" / "last.pt"
+    cfg_path = out / "config.json"
+    if not resume:
+        if {p for p in out.iterdir() if p.name != RUN_LOCK} - set(_leftovers(out)):
+            raise FileExistsError(f"{out}: run folder exists and is not empty; use --resume or another --out")
+        _remove_leftovers(out)  # a run killed while writing its config.json: start afresh
+        return None
+    if not cfg_path.exists():
+        raise FileNotFoundError(f"{cfg_path}: nothing to resume (no config.json in this run folder)")
+    _remove_leftovers(out)
+    saved = Config.load(cfg_path)
+    if saved.to_dict() != config.to_dict():
+        diff = _config_diff(saved.to_dict(), config.to_dict())
+        raise ValueError(
+            f"{cfg_path}: the run was made with another config ({diff}); resume with the same options"
+        )
+    _check_same_dataset(out, data, fingerprint)
+    if not ckpt.exists():
+        # killed before its first checkpoint: nothing to lose, start again from iteration 0
+        log.warning(
+            "%s: no checkpoint yet (the run stopped before its first); starting from iteration 0", out
+        )
+        return None
+    return _read_checkpoint(ckpt)
 
 
 def finish_run(trainer: Trainer, dataset: Any) -> SelfModel:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from softnerf.config import Config
-from softnerf.model.methods.base import Losses, SelfModelNet
+from softnerf.model.methods.base import Losses, RayOptions, SelfModelNet
 from softnerf.model.methods.softnerf import SoftNeRF
 from softnerf.model.methods.trbst import TRBST, TRBSTField
 
@@ -19,4 +19,13 @@ def make_network(cfg: Config, scene_box: np.ndarray, cable_length_range: np.ndar
     return METHODS[cfg.method](cfg, scene_box, cable_length_range)
 
 
-__all__ = ["METHODS", "TRBST", "Losses", "SelfModelNet", "SoftNeRF", "TRBSTField", "make_network"]
+__all__ = [
+    "METHODS",
+    "TRBST",
+    "Losses",
+    "RayOptions",
+    "SelfModelNet",
+    "SoftNeRF",
+    "TRBSTField",
+    "make_network",
+]

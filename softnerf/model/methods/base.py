@@ -8,13 +8,14 @@ returns, and nothing outside the method classes asks which method it holds.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
 import torch
-from torch import nn
+from torch import Tensor, nn
 
-from softnerf.config import Config, RenderConfig, TrainConfig
+from softnerf.config import Config, TrainConfig
 from softnerf.data.labelled import LabelledPoints
 from softnerf.model.fields import SceneNormalization
 from softnerf.render.neus import RenderOutput
@@ -22,6 +23,16 @@ from softnerf.render.rays import box_near_far
 
 # name -> (weight, value) of each loss term of a step; the trainer minimises sum(weight * value)
 Losses = dict[str, tuple[float, torch.Tensor]]
+
+
+@dataclass(frozen=True)
+class RayOptions:
+    """How a training render is taken: NeuS's cos-annealing ratio (0 -> 1 early in training) and the
+    SDF gradient, analytic (double backward) or by central finite differences of step `fd_eps`."""
+
+    cos_anneal_ratio: float = 1.0
+    gradient: str = "analytic"
+    fd_eps: float = 1e-3
 
 
 class SelfModelNet(nn.Module):
@@ -48,30 +59,18 @@ class SelfModelNet(nn.Module):
         raise NotImplementedError
 
     def render_rays(
-        self,
-        rays_o: torch.Tensor,
-        rays_d: torch.Tensor,
-        f_k: torch.Tensor,
-        training: bool,
-        cos_anneal_ratio: float = 1.0,
-        gradient: str = "analytic",
-        fd_eps: float = 1e-3,
-        render_cfg: RenderConfig | None = None,
+        self, rays_o: Tensor, rays_d: Tensor, f_k: Tensor, training: bool, options: RayOptions | None = None
     ) -> RenderOutput:
-        """Render rays (metres, world frame); f_k: (R, K) kinematic features per ray."""
+        """Render rays (metres, world frame) with gradients for training; f_k: (R, K) kinematic features
+        per ray."""
         raise NotImplementedError
 
     def render_inference(
-        self,
-        rays_o: torch.Tensor,
-        rays_d: torch.Tensor,
-        f_k: torch.Tensor,
-        with_rgb: bool = True,
-        bound: torch.Tensor | None = None,
-    ) -> dict[str, torch.Tensor]:
+        self, rays_o: Tensor, rays_d: Tensor, f_k: Tensor, with_rgb: bool = True, box: Tensor | None = None
+    ) -> dict[str, Tensor]:
         """Inference render of rays (metres, world frame), no gradients: {"mask" (R,) in [0, 1],
         "depth" (R,) metres (0 where the ray misses), and "rgb" (R, 3) when `with_rgb`}. f_k: (R, K) or
-        (1, K). `bound`: a (2, 3) box in the normalised frame outside which the field is known to be
+        (1, K). `box`: a (2, 3) box in the normalised frame outside which the field is known to be
         empty for these cables (`surface_bound`); rays that miss it cost nothing."""
         raise NotImplementedError
 

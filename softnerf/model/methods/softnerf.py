@@ -7,12 +7,12 @@ import dataclasses
 import math
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 from softnerf.config import RenderConfig, TrainConfig
 from softnerf.model.fields import KinematicSDFField
 from softnerf.model.losses import color_loss, eikonal_loss, mask_loss
-from softnerf.model.methods.base import Losses, SelfModelNet
+from softnerf.model.methods.base import Losses, RayOptions, SelfModelNet
 from softnerf.render.neus import (
     RenderOutput,
     render_neus,
@@ -47,26 +47,19 @@ class SoftNeRF(SelfModelNet):
         return self.field.sdf(x, f_k)
 
     def render_rays(
-        self,
-        rays_o: torch.Tensor,
-        rays_d: torch.Tensor,
-        f_k: torch.Tensor,
-        training: bool,
-        cos_anneal_ratio: float = 1.0,
-        gradient: str = "analytic",
-        fd_eps: float = 1e-3,
-        render_cfg: RenderConfig | None = None,
+        self, rays_o: Tensor, rays_d: Tensor, f_k: Tensor, training: bool, options: RayOptions | None = None
     ) -> RenderOutput:
-        rcfg = render_cfg or self.cfg.render
+        rcfg, opt = self.cfg.render, options or RayOptions()
         o = self.norm.points(rays_o)
         near, far = self.near_far(o, rays_d, rcfg.box_margin)
         field = self.field
         z = sample_along_rays(lambda x, idx: field.sdf(x, f_k[idx]), o, rays_d, near, far, rcfg, training)
         create_graph = training and torch.is_grad_enabled()
+        fd_eps = opt.fd_eps
 
         def sdf_color(x: torch.Tensor, dirs: torch.Tensor, idx: torch.Tensor):
             fk = f_k[idx]
-            if gradient == "finite_difference":
+            if opt.gradient == "finite_difference":
                 sdf, h = field.sdf_and_features(x, fk)
                 offsets = torch.eye(3, device=x.device, dtype=x.dtype) * fd_eps
                 grads = [
@@ -84,26 +77,21 @@ class SoftNeRF(SelfModelNet):
             return sdf, field.color(x, dirs, h), grad
 
         return render_neus(
-            sdf_color, o, rays_d, z, far, field.inv_s(), cos_anneal_ratio,
+            sdf_color, o, rays_d, z, far, field.inv_s(), opt.cos_anneal_ratio,
             torch.sigmoid(self.background), self.inside_box,
         )  # fmt: skip
 
     @torch.no_grad()
     def render_inference(
-        self,
-        rays_o: torch.Tensor,
-        rays_d: torch.Tensor,
-        f_k: torch.Tensor,
-        with_rgb: bool = True,
-        bound: torch.Tensor | None = None,
-    ) -> dict[str, torch.Tensor]:
+        self, rays_o: Tensor, rays_d: Tensor, f_k: Tensor, with_rgb: bool = True, box: Tensor | None = None
+    ) -> dict[str, Tensor]:
         """Eq. 1, 2, 6 on the SDF at the ends of the sections between the search's samples (uniform and
         importance, `search_samples`), so no SDF gradient is needed; the colour decoder runs only at
         the midpoints of sections with a visible weight."""
         R, field = rays_o.shape[0], self.field
         fk = f_k.expand(R, -1)
         o = self.norm.points(rays_o)
-        box = self.render_box(self.cfg.render.box_margin) if bound is None else bound
+        box = self.render_box(self.cfg.render.box_margin) if box is None else box
         near, far, hit = box_near_far(o, rays_d, box)
         hit &= bool((box[0] <= box[1]).all())  # an empty bound: no surface for these cables
         background = torch.sigmoid(self.background)

@@ -18,12 +18,12 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch import nn
+from torch import Tensor, nn
 
-from softnerf.config import RenderConfig, TrainConfig, TRBSTConfig
+from softnerf.config import TrainConfig, TRBSTConfig
 from softnerf.data.labelled import LabelledPoints
 from softnerf.model.encoders import PositionalEncoding
-from softnerf.model.methods.base import Losses, SelfModelNet
+from softnerf.model.methods.base import Losses, RayOptions, SelfModelNet
 from softnerf.render.neus import RenderOutput
 from softnerf.render.occupancy import render_occupancy
 
@@ -116,17 +116,9 @@ class TRBST(SelfModelNet):
         return self.surface_level - self.field.occupancy(x, f_k)
 
     def render_rays(
-        self,
-        rays_o: torch.Tensor,
-        rays_d: torch.Tensor,
-        f_k: torch.Tensor,
-        training: bool,
-        cos_anneal_ratio: float = 1.0,
-        gradient: str = "analytic",
-        fd_eps: float = 1e-3,
-        render_cfg: RenderConfig | None = None,
+        self, rays_o: Tensor, rays_d: Tensor, f_k: Tensor, training: bool, options: RayOptions | None = None
     ) -> RenderOutput:
-        rcfg = render_cfg or self.cfg.render
+        rcfg = self.cfg.render
         o = self.norm.points(rays_o)
         near, far = self.near_far(o, rays_d, rcfg.box_margin)
         return render_occupancy(
@@ -136,14 +128,9 @@ class TRBST(SelfModelNet):
 
     @torch.no_grad()
     def render_inference(
-        self,
-        rays_o: torch.Tensor,
-        rays_d: torch.Tensor,
-        f_k: torch.Tensor,
-        with_rgb: bool = True,
-        bound: torch.Tensor | None = None,
-    ) -> dict[str, torch.Tensor]:
-        """The silhouette value as mask and grey image (TRBST has no colour); `bound` is not used."""
+        self, rays_o: Tensor, rays_d: Tensor, f_k: Tensor, with_rgb: bool = True, box: Tensor | None = None
+    ) -> dict[str, Tensor]:
+        """The silhouette value as mask and grey image (TRBST has no colour); `box` is not used."""
         out = self.render_rays(rays_o, rays_d, f_k.expand(rays_o.shape[0], -1), training=False)
         result = {"mask": out.mask.clamp(0, 1), "depth": out.depth * self.norm.scale}
         if with_rgb:
