@@ -50,6 +50,7 @@ from softnerf.robot.chain import BASE_FRAME, MAX_JOINT_ANGLE, Chain, exp_so3
 from softnerf.robot.rod import RodModel, build_rod
 from softnerf.robot.shape import RobotShape
 from softnerf.robot.spec import TrunkSpec
+from softnerf.utils import die_with_parent
 
 try:
     from threadpoolctl import ThreadpoolController
@@ -434,7 +435,9 @@ def simulate_shapes(
         chunks = np.array_split(arr, n_chunks)
         ctx = mp.get_context("fork" if sys.platform.startswith("linux") else "spawn")
         results: list[list[RobotShape]] = []
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        with ProcessPoolExecutor(
+            max_workers=workers, mp_context=ctx, initializer=die_with_parent, initargs=(os.getpid(),)
+        ) as pool:
             for chunk_out in pool.map(_simulate_chunk, [spec] * n_chunks, chunks, [warm_start] * n_chunks):
                 results.append(chunk_out)
                 if bar is not None:
