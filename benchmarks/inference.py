@@ -25,6 +25,7 @@ import torch
 
 from softnerf.data import load_dataset
 from softnerf.eval.plots import scaled_camera
+from softnerf.eval.report import git_version
 from softnerf.model import SelfModel
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -119,14 +120,8 @@ def main() -> None:
     if args.inner:
         args.out.write_text(json.dumps(result))
         return
-    head = subprocess.run(
-        ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
-    )
-    dirty = subprocess.run(
-        ["git", "-C", str(ROOT), "status", "--porcelain", "softnerf"], capture_output=True, text=True
-    )
     result.update({
-        "commit": head.stdout.strip() + (" (with local changes)" if dirty.stdout.strip() else ""),
+        "commit": git_version(ROOT),
         "machine": f"{os.cpu_count()} CPUs, torch {torch.__version__}",
         "load_before": os.getloadavg(),
         "run": str(args.run),

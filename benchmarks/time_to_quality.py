@@ -27,6 +27,7 @@ import torch
 
 from softnerf.config import preset
 from softnerf.data import load_dataset
+from softnerf.eval.report import git_version
 from softnerf.experiments.reproduce import CurveRecorder
 from softnerf.train.trainer import Trainer
 from softnerf.utils import pick_evenly
@@ -110,14 +111,8 @@ def main() -> None:
     if args.row_out is not None:
         args.row_out.write_text(json.dumps(run_row(args)))
         return
-    head = subprocess.run(
-        ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
-    )
-    dirty = subprocess.run(
-        ["git", "-C", str(ROOT), "status", "--porcelain", "softnerf"], capture_output=True, text=True
-    )
     result = {
-        "commit": head.stdout.strip() + (" (with local changes)" if dirty.stdout.strip() else ""),
+        "commit": git_version(ROOT),
         "data": str(args.data), "iters": args.iters, "eval_every": args.eval_every, "configs": args.configs,
         "resolution": args.resolution, "threads": args.threads, "paper": PAPER, "rows": {},
         "machine": f"{os.cpu_count()} CPUs, torch {torch.__version__}",
