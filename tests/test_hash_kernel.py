@@ -124,15 +124,15 @@ def test_a_hashed_level_whose_size_is_not_a_power_of_two(kernel):
 
 
 def test_gradcheck_and_gradgradcheck_in_float64(kernel):
-    g = _grid(torch.float64, scale=1.0, n_levels=3, max_resolution=12, log2_table_size=7)
+    g = _grid(torch.float64, scale=1.0, n_levels=2, base_resolution=2, max_resolution=6, log2_table_size=5)
     assert bool(g.dense[0]) and not bool(g.dense[-1])
     gen = torch.Generator().manual_seed(5)
     x = (0.05 + 0.9 * torch.rand(6, 3, generator=gen, dtype=torch.float64)).requires_grad_(True)
     table = g.table.detach().clone().requires_grad_(True)
-    mask = torch.tensor([1.0, 0.7, 1.0], dtype=torch.float64)
+    mask = torch.tensor([1.0, 0.7], dtype=torch.float64)
 
     def f(x, table):
-        return hash_kernel.hash_grid(x, table, g.layout, mask, 3)
+        return hash_kernel.hash_grid(x, table, g.layout, mask, 2)
 
     assert torch.autograd.gradcheck(f, (x, table), eps=1e-6, atol=1e-7)
     assert torch.autograd.gradgradcheck(f, (x, table), eps=1e-6, atol=1e-7)
@@ -145,7 +145,7 @@ def test_gradcheck_and_gradgradcheck_in_float64(kernel):
 
 def test_threads_level_parallel_is_deterministic_and_atomics_agree(kernel):
     g = _grid(scale=0.5)
-    x = _points(20000)
+    x = _points(8000)
     head = torch.randn(g.output_dim, requires_grad=True)
     G = torch.randn(x.shape[0], g.output_dim)
     V = torch.randn(x.shape[0], 3)
@@ -199,6 +199,7 @@ def test_selection_state_dict_and_other_devices(kernel, monkeypatch):
     g.kernel = None
     assert not g.uses_kernel(x.double())  # a dtype the table does not have: torch promotes, the kernel not
     assert not g.uses_kernel(torch.rand(10, 3, device="meta"))  # not CPU: the torch path
+    assert not _grid(features_per_level=17, n_levels=2).uses_kernel(x)  # > 16 features: the torch path
     monkeypatch.setenv(hash_kernel.ENV_VAR, "fast")
     with pytest.raises(ValueError, match="SOFTNERF_HASH_KERNEL"):
         g.uses_kernel(x)

@@ -3,8 +3,8 @@
 `csrc/hash_grid.cpp` holds three operators (forward, backward, double backward) with the maths of the
 pure-PyTorch `HashGrid.forward_torch`, threaded with OpenMP (at::parallel_for, over levels and points),
 float32 and float64. It is built with torch.utils.cpp_extension on first use, for this CPU
-(-march=native, a generic build if that fails): 15-70 s on a 2-core machine, once; torch caches the
-build in TORCH_EXTENSIONS_DIR (default ~/.cache/torch_extensions) and rebuilds when the source changes.
+(-march=native, a generic build if that fails): 30-60 s on a 2-core machine, once; torch caches the
+build in TORCH_EXTENSIONS_DIR (default ~/.cache/torch_extensions), one folder per source version.
 
 Which path a CPU HashGrid takes is set by the environment variable SOFTNERF_HASH_KERNEL, or per module by
 `HashGrid.kernel` (which wins when not None):
@@ -42,7 +42,7 @@ ENV_VAR = "SOFTNERF_HASH_KERNEL"
 MODES = ("auto", "off", "on")
 SOURCE = Path(__file__).parent / "csrc" / "hash_grid.cpp"
 _EXT_NAME = "softnerf_hash_grid"
-MAX_FEATURES = 32  # kMaxFeatures in the kernel
+MAX_FEATURES = 16  # kMaxFeatures in the kernel (more features per level: the torch path)
 
 _lock = threading.Lock()
 _loaded = False
@@ -72,31 +72,36 @@ def _ensure_ninja_on_path() -> None:
     os.environ["PATH"] = os.pathsep.join([*dirs, os.environ.get("PATH", "")])
 
 
-def _cpu_tag() -> str:
-    """A short hash of this CPU's feature flags: the build is tuned for the CPU it runs on (-march=native),
-    so a cache shared between machines must not hand it to another CPU."""
+def _build_tag() -> str:
+    """A short hash of the source, torch's version and this CPU's feature flags, for the build's name:
+    the build is tuned for the CPU it runs on (-march=native), so a cache shared between machines must not
+    hand it to another CPU; and checkouts of different versions sharing the cache must not rebuild over
+    each other's builds (torch keeps one build per name)."""
     try:
         with open("/proc/cpuinfo") as f:
             flags = next((line for line in f if line.startswith(("flags", "Features"))), "")
     except OSError:
         flags = ""
-    key = flags or f"{platform.machine()} {platform.processor()}"
-    return hashlib.sha1(key.encode()).hexdigest()[:10]
+    key = hashlib.sha1(SOURCE.read_bytes())
+    key.update(torch.__version__.encode())
+    key.update((flags or f"{platform.machine()} {platform.processor()}").encode())
+    return key.hexdigest()[:12]
 
 
 def _build() -> None:
     from torch.utils import cpp_extension
 
     _ensure_ninja_on_path()
-    log.info("building the fused CPU hash-grid kernel (first use; cached afterwards)")
+    log.info("loading the fused CPU hash-grid kernel (built on first use, then cached)")
     common = {"sources": [str(SOURCE)], "extra_ldflags": ["-fopenmp"], "is_python_module": False}
     try:  # tuned for this CPU (AVX2 / AVX-512 where present): about twice as fast as the generic build
         cpp_extension.load(
-            name=f"{_EXT_NAME}_{_cpu_tag()}", extra_cflags=["-O3", "-fopenmp", "-march=native"], **common
+            name=f"{_EXT_NAME}_{_build_tag()}", extra_cflags=["-O3", "-fopenmp", "-march=native"], **common
         )
     except Exception as exc:  # e.g. a compiler without -march=native
         log.info("native build failed (%s); building the generic one", type(exc).__name__)
-        cpp_extension.load(name=f"{_EXT_NAME}_generic", extra_cflags=["-O3", "-fopenmp"], **common)
+        name = f"{_EXT_NAME}_generic_{_build_tag()}"
+        cpp_extension.load(name=name, extra_cflags=["-O3", "-fopenmp"], **common)
     torch.ops.softnerf_hash.double_backward  # noqa: B018 (raises if the operators did not register)
 
 
@@ -112,11 +117,13 @@ def available(required: bool = False) -> bool:
                     _loaded = True
                 except Exception as exc:  # no compiler, no ninja, no headers, a read-only cache...
                     _error = exc
+                    lines = str(exc).strip().splitlines() or [""]
+                    why = next((line for line in lines if "error" in line.lower()), lines[-1]).strip()
                     log.warning(
                         "the fused CPU hash-grid kernel could not be built (%s: %s); using the pure-PyTorch "
                         "hash grid (slower). Set %s=off to silence this.",
                         type(exc).__name__,
-                        str(exc).strip().splitlines()[-1] if str(exc).strip() else "",
+                        why[:300],
                         ENV_VAR,
                     )
     if required and not _loaded:

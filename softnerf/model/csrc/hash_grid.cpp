@@ -46,7 +46,7 @@ namespace {
 
 constexpr uint32_t kPrime1 = 2654435761u;
 constexpr uint32_t kPrime2 = 805459861u;
-constexpr int kMaxFeatures = 32;
+constexpr int kMaxFeatures = 16;
 constexpr int kB = 32;                  // points per block
 constexpr int64_t kSerialWork = 8192;   // below this many (point, level) pairs: one thread
 
