@@ -27,6 +27,7 @@ from softnerf.data import load_dataset
 from softnerf.eval.plots import scaled_camera
 from softnerf.eval.report import git_version
 from softnerf.model import SelfModel
+from softnerf.utils import write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -136,8 +137,7 @@ def main() -> None:
         extra = f"{b['seconds']:>12.3f}{b['seconds'] / r['seconds']:>9.1f}x" if b else ""
         print(f"{r['job']:<16}{r['threads']:>8}{r['seconds']:>10.3f}{r['points_per_s'] / 1e6:>11.3f}{extra}")
     print(f"load average before / after: {result['load_before']} / {result['load_after']}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    write_json(args.out, result)
     print(f"wrote {args.out}")
 
 

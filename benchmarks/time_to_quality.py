@@ -30,7 +30,7 @@ from softnerf.data import load_dataset
 from softnerf.eval.report import git_version
 from softnerf.experiments.reproduce import CurveRecorder
 from softnerf.train.trainer import Trainer
-from softnerf.utils import pick_evenly
+from softnerf.utils import pick_evenly, write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = {"completion_ratio_2cm": 95.375, "accuracy_cm": 0.241, "completeness_cm": 0.766}
@@ -134,8 +134,7 @@ def main() -> None:
         ratio = rows["torch"]["reached"]["step_seconds"] / rows["kernel"]["reached"]["step_seconds"]
         result["speedup_to_quality"] = ratio
         print(f"time to quality: kernel {ratio:.1f}x faster than the pure-PyTorch grid")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    write_json(args.out, result)
     print(f"wrote {args.out}")
 
 
