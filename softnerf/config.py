@@ -91,12 +91,32 @@ class FieldConfig:
     init_radius: float = 0.5  # geometric initialisation: a sphere of this radius in the unit scene box
     init_variance: float = 0.3  # NeuS: s = exp(10 * variance)
     init_fit_steps: int = 150  # regression steps that make the initial field exactly that sphere
+    # "he": the kinematic encoder starts with He-normal weights and zero biases, so F_k varies across
+    # cable settings as much as the cables do; "torch": PyTorch's default (uniform, variance
+    # 1/(3 fan_in)), through whose ReLU layers that variation shrinks ~2.5x each (26x in all at `fast`)
+    kinematic_init: Literal["he", "torch"] = "he"
+    # Cable conditioning. The paper's: F_k concatenated to the grid features (`kinematic_concat`).
+    # Ours, off in the paper's preset: a cable-conditioned warp x_c = x + Delta(gamma(x), F_k) of each
+    # point into a canonical body before the grid (as in D-NeRF), so a bend moves the shape the grid
+    # holds instead of asking the decoder for a new one (see model.fields.DeformationField).
+    deformation: bool = False
+    kinematic_concat: bool = True
+    deform_width: int = 64
+    deform_depth: int = 3
+    deform_frequencies: int = 4  # of gamma(x), the warp's positional encoding
 
     def __post_init__(self) -> None:
+        if not (self.deformation or self.kinematic_concat):
+            raise ValueError(
+                "field.kinematic_concat: False needs field.deformation: True (the field would not see "
+                "the cables at all)"
+            )
         _check("field.", self, {
             **{k: (_at_least(1), "an integer >= 1") for k in (
-                "kinematic_width", "kinematic_features", "sdf_width", "color_width")},
-            **{k: (_at_least(2), "an integer >= 2") for k in ("kinematic_depth", "sdf_depth", "color_depth")},
+                "kinematic_width", "kinematic_features", "sdf_width", "color_width", "deform_width")},
+            **{k: (_at_least(2), "an integer >= 2") for k in (
+                "kinematic_depth", "sdf_depth", "color_depth", "deform_depth")},
+            "deform_frequencies": (_at_least(0), "an integer >= 0"),
             "geo_features": (_at_least(0), "an integer >= 0"),
             "init_radius": (_positive, "a number > 0"),
             "init_fit_steps": (_at_least(0), "an integer >= 0"),
@@ -158,6 +178,7 @@ class TrainConfig:
     iters: int = 100_000
     lr: float = 1e-2  # hash grid
     lr_mlp: float = 1e-3
+    lr_variance: float | None = None  # of the NeuS sharpness parameter (None: lr_mlp, as NeuS)
     warmup_iters: int = 500
     lr_final_ratio: float = 0.05  # cosine decay to lr * ratio
     rays_per_image: int = 256  # 64 error-guided + 192 uniform (Sec. II-C)
@@ -182,6 +203,10 @@ class TrainConfig:
     error_refresh_every: int = 1000  # iterations between refreshes of a share of the error maps
     error_refresh_images: int = 0  # images refreshed each time, 0 = all
     error_floor: float = 1e-3  # added to the error map so the PDF covers every pixel
+    # ours, 0 in the paper's preset: rays per image drawn uniformly inside the silhouette's box (grown
+    # by box_margin times its size); the rest of the uniform rays still cover the whole frame
+    box_rays: int = 0
+    box_margin: float = 0.1
     # bookkeeping
     log_every: int = 50
     checkpoint_every: int = 2000
@@ -202,7 +227,13 @@ class TrainConfig:
             "lr_final_ratio": (lambda v: isinstance(v, int | float) and 0 <= v <= 1, "a number in [0, 1]"),
             "n_error_rays": (lambda v: isinstance(v, int) and 0 <= v <= self.rays_per_image,
                              f"an integer in 0..rays_per_image ({self.rays_per_image})"),
+            "box_rays": (lambda v: isinstance(v, int) and 0 <= v <= self.rays_per_image - self.n_error_rays,
+                         f"an integer in 0..rays_per_image - n_error_rays "
+                         f"({self.rays_per_image - self.n_error_rays})"),
+            "box_margin": (_non_negative, "a number >= 0"),
         })  # fmt: skip
+        if self.lr_variance is not None and not _positive(self.lr_variance):
+            raise ValueError(f"train.lr_variance: expected None or a number > 0, got {self.lr_variance!r}")
 
 
 @dataclass
@@ -334,6 +365,23 @@ def tiny() -> Config:
 
 
 PRESETS = {"paper": paper, "fast": fast, "tiny": tiny}
+
+# the parts of the training schedule given in iterations, which `scale_schedule` scales with the total
+SCALED_SCHEDULE = ("warmup_iters", "coarse_iters", "cos_anneal_iters", "level_every", "error_refresh_every")
+
+
+def scale_schedule(cfg: Config, iters: int) -> Config:
+    """A copy of `cfg` trained for `iters` iterations with its schedule (warm-up, coarse phase,
+    cos-annealing, level activation, error-map refreshes) scaled by iters / cfg.train.iters."""
+    if not isinstance(iters, int) or iters < 1:
+        raise ValueError(f"iters: expected an integer >= 1, got {iters!r}")
+    out = Config.from_dict(cfg.to_dict())
+    factor = iters / cfg.train.iters
+    out.train.iters = iters
+    if factor != 1.0:
+        for name in SCALED_SCHEDULE:
+            setattr(out.train, name, max(1, round(getattr(cfg.train, name) * factor)))
+    return out
 
 
 def preset(name: str) -> Config:

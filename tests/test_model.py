@@ -329,3 +329,44 @@ def test_loading_a_model_file_runs_no_code(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="evil.pt"):
         SelfModel.load(tmp_path / "evil.pt")
     assert not (tmp_path / "softnerf-pwned").exists()
+
+
+def test_deformation_starts_as_the_identity_and_moves_the_canonical_body():
+    cfg = tiny()
+    cfg.field.deformation = True
+    torch.manual_seed(0)
+    warped = SelfModel.create(cfg, BOX, RANGE, device="cpu")
+    torch.manual_seed(0)
+    plain_cfg = tiny()
+    plain = SelfModel.create(plain_cfg, BOX, RANGE, device="cpu")
+    field = warped.net.field
+    x = torch.rand(200, 3) * 2 - 1
+    f_k = field.kinematic_features(torch.zeros(200, RANGE.shape[0]))
+    # a zero last layer: x_c = x, so the field is its sphere initialisation, for every cable setting
+    assert torch.count_nonzero(field.deformation(x, f_k)) == 0
+    center = BOX.mean(axis=0)
+    scale = (BOX[1] - BOX[0]).max() / 2
+    r = cfg.field.init_radius * scale
+    assert (
+        warped.sdf(center[None], RANGE.mean(axis=1))[0]
+        < 0
+        < warped.sdf((center + [0, 0, 1.3 * r])[None], RANGE.mean(axis=1))[0]
+    )
+    # a constant warp Delta = -t (the last layer's bias) moves the body by +t: SDF(x) = SDF_0(x - t)
+    t = torch.tensor([0.2, -0.1, 0.05])
+    with torch.no_grad():
+        field.deformation.mlp[-1].bias.copy_(-t)
+    shifted = field.sdf(x + t, f_k)
+    with torch.no_grad():
+        field.deformation.mlp[-1].bias.zero_()
+    assert torch.allclose(shifted, field.sdf(x, f_k), atol=1e-5)
+    assert plain.net.field.deformation is None
+
+
+def test_deformation_only_field_needs_the_warp():
+    from softnerf.config import FieldConfig
+
+    with pytest.raises(ValueError, match="field.kinematic_concat"):
+        FieldConfig(kinematic_concat=False)
+    field_cfg = FieldConfig(deformation=True, kinematic_concat=False)
+    assert field_cfg.kinematic_concat is False

@@ -186,3 +186,38 @@ def test_mask_loss_pass_through_pulls_in_a_robot_pixel_rendered_empty():
     eps = 1e-3
     expected = torch.tensor([-1 / eps, -1 / 0.5, 1 / eps]) / 3
     assert torch.allclose(acc.grad, expected, rtol=1e-4)
+
+
+def test_silhouette_box_sampler_draws_inside_the_grown_box_only():
+    from softnerf.train.samplers import SilhouetteBoxSampler
+
+    masks = torch.zeros(3, 40, 60, dtype=torch.uint8)
+    masks[0, 10:20, 30:40] = 1  # a 10 x 10 silhouette: grown by 0.5 * 10 = 5 px on each side
+    masks[1, 0:4, 54:60] = 1  # 4 x 6 at the corner (grown by 3): the grown box is clipped to the image
+    sampler = SilhouetteBoxSampler(masks, margin=0.5)  # image 2 is empty: the whole frame
+    assert sampler.boxes.tolist() == [[25, 5, 45, 25], [51, 0, 60, 7], [0, 0, 60, 40]]
+    gen = torch.Generator().manual_seed(0)
+    ids = torch.tensor([0, 1, 2, 0])
+    idx = sampler.sample(ids, 4000, gen).reshape(4, 4000, 3)
+    for k, i in enumerate(ids.tolist()):
+        c0, r0, c1, r1 = sampler.boxes[i].tolist()
+        cols, rows = idx[k, :, 1], idx[k, :, 2]
+        assert (idx[k, :, 0] == i).all()
+        assert cols.min() == c0 and cols.max() == c1 - 1 and rows.min() == r0 and rows.max() == r1 - 1
+    # uniform inside the box: each of image 0's 20 columns gets about 1/20 of the draws
+    counts = torch.bincount(idx[[0, 3], :, 1].reshape(-1) - 25, minlength=20).float()
+    assert (counts / counts.sum() - 1 / 20).abs().max() < 0.015
+
+
+def test_box_rays_leave_uniform_rays_over_the_whole_frame(tiny_data):
+    cfg = _cfg(iters=1)
+    cfg.train.box_rays = 16
+    trainer = Trainer(cfg, load_dataset(tiny_data), device="cpu", progress=False)
+    batch_idx = []
+    orig = trainer.uniform.sample
+    trainer.uniform.sample = lambda ids, n, g: batch_idx.append(n) or orig(ids, n, g)
+    trainer.sample_batch(0)
+    assert batch_idx == [cfg.train.rays_per_image - 16]
+    with pytest.raises(ValueError, match="train.box_rays"):
+        cfg.train.box_rays = cfg.train.rays_per_image
+        cfg.train.__post_init__()

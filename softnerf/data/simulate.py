@@ -100,6 +100,9 @@ class SimulateConfig:
     """processes for mechanics and rendering (default: up to 2)."""
     depth: bool = False
     """also write 16-bit depth PNGs (depth/, nerfstudio's depth format)."""
+    robot: Path | None = None
+    """a robot.json (`TrunkSpec`: geometry, material, cables, any cable count) to simulate instead of
+    the default 4-cable trunk; a dataset's own robot.json is one."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "out", Path(self.out))
@@ -252,7 +255,9 @@ def _simulate_locked(cfg: SimulateConfig, spec: TrunkSpec | None, progress: bool
     out = cfg.out
     workers = min(2, os.cpu_count() or 1) if cfg.workers is None else max(1, cfg.workers)
 
-    intact = TrunkSpec() if spec is None else spec
+    if spec is None:
+        spec = TrunkSpec() if cfg.robot is None else TrunkSpec.load(cfg.robot)
+    intact = spec
     spec = intact.damaged(damage) if damage else intact
     # Commands live in the intact trunk's range; a damaged trunk's winches pull the same amounts, so
     # its physical cable lengths are the commands less the lost rest length (see `damage_offset`).

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from softnerf.config import preset
+from softnerf.config import preset, scale_schedule
 from softnerf.data import load_dataset, simulate_dataset
 from softnerf.eval.evaluate import evaluate, markdown_table, sorted_configs, tip_summary
 from softnerf.eval.plots import figure_camera, plot_shapes
@@ -123,8 +123,7 @@ def demo(
         test_configs=test_configs, seed=0,
     )  # fmt: skip
     t_sim = time.perf_counter() - t0
-    cfg = preset("fast")
-    cfg.train.iters = iters
+    cfg = scale_schedule(preset("fast"), iters)
     model = train_run(data, out / "run", cfg, device=device)
     t_train = time.perf_counter() - t0 - t_sim
     dataset = load_dataset(data)

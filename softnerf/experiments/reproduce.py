@@ -43,7 +43,7 @@ import torch
 import trimesh
 import tyro
 
-from softnerf.config import Config, PresetName
+from softnerf.config import SCALED_SCHEDULE, Config, PresetName, scale_schedule
 from softnerf.config import preset as make_preset
 from softnerf.data import load_dataset
 from softnerf.data.labelled import LabelledPoints, configs_with_meshes, labelled_points
@@ -66,7 +66,6 @@ from softnerf.utils import atomic_write_text, json_ready, pick_evenly, resolve_d
 log = logging.getLogger(__name__)
 
 FORMAT = "softnerf-reproduce/1"
-SCALED_SCHEDULE = ("warmup_iters", "coarse_iters", "cos_anneal_iters", "level_every", "error_refresh_every")
 CURVE_FIELDS = ["method", "iter", "seconds", "step_seconds", *MESH_KEYS, "failed"]
 # the cheaper surface calibration of every Fig. 4 point (a method that calibrates its level)
 CURVE_CONFIGS = 2
@@ -179,20 +178,6 @@ BUDGETS: dict[str, Budget] = {
 
 
 # ---------------------------------------------------------------- configs
-def scale_schedule(cfg: Config, iters: int) -> Config:
-    """A copy of `cfg` trained for `iters` iterations with its schedule (warm-up, coarse phase,
-    cos-annealing, level activation, error-map refreshes) scaled by iters / cfg.train.iters."""
-    if iters < 1:
-        raise ValueError(f"iters: must be >= 1, got {iters}")
-    out = copy.deepcopy(cfg)
-    factor = iters / cfg.train.iters
-    out.train.iters = iters
-    if factor != 1.0:
-        for name in SCALED_SCHEDULE:
-            setattr(out.train, name, max(1, round(getattr(cfg.train, name) * factor)))
-    return out
-
-
 def row_config(row: str, base: Config) -> Config:
     """The config of one row of Table II from the budget's (scaled) preset."""
     if row not in ROWS:

@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from softnerf.config import FieldConfig
-from softnerf.model.encoders import make_hash_grid
+from softnerf.model.encoders import PositionalEncoding, make_hash_grid
 
 
 class SceneNormalization(nn.Module):
@@ -49,6 +49,16 @@ class SceneNormalization(nn.Module):
         return (self.scene_box - self.center) / self.scale
 
 
+def _he_init(mlp: nn.Sequential, last_gain: float = 1.0) -> None:
+    """He-normal weights (std sqrt(2 / fan_in)) and zero biases for the hidden layers, std
+    last_gain * sqrt(1 / fan_in) for the last: the input's variation keeps its size through the layers."""
+    linears = [m for m in mlp if isinstance(m, nn.Linear)]
+    for i, lin in enumerate(linears):
+        gain = math.sqrt(2.0) if i < len(linears) - 1 else last_gain
+        nn.init.normal_(lin.weight, 0.0, gain / math.sqrt(lin.in_features))
+        nn.init.zeros_(lin.bias)
+
+
 def _mlp(dims: list[int], activation: type[nn.Module] = nn.ReLU) -> nn.Sequential:
     layers: list[nn.Module] = []
     for i in range(len(dims) - 1):
@@ -58,9 +68,31 @@ def _mlp(dims: list[int], activation: type[nn.Module] = nn.ReLU) -> nn.Sequentia
     return nn.Sequential(*layers)
 
 
+class DeformationField(nn.Module):
+    """Delta(x, F_k): the offset that takes an observed point into the canonical body, x_c = x + Delta.
+    A small MLP on gamma(x) (a low-frequency positional encoding: a bend is smooth in space) and F_k.
+    Its last layer starts at zero, so training starts from the identity warp."""
+
+    def __init__(self, kinematic_features: int, width: int, depth: int, n_frequencies: int):
+        super().__init__()
+        self.encoding = PositionalEncoding(3, n_frequencies)
+        dims = [self.encoding.output_dim + kinematic_features] + [width] * (depth - 1) + [3]
+        self.mlp = _mlp(dims, activation=lambda: nn.Softplus(beta=100))
+        _he_init(self.mlp)
+        nn.init.zeros_(self.mlp[-1].weight)
+        nn.init.zeros_(self.mlp[-1].bias)
+
+    def forward(self, x: torch.Tensor, f_k: torch.Tensor) -> torch.Tensor:
+        return self.mlp(torch.cat([self.encoding(x), f_k], dim=-1))
+
+
 class KinematicSDFField(nn.Module):
     """SoftNeRF's field. F_k = K_phi(A) (kinematic encoder), (s, h) = D_tau(F_g(x), F_k) (Eq. 4),
-    c = D_gamma(p, v, h) (Eq. 5), and the NeuS sharpness s of Phi_s (Eq. 6)."""
+    c = D_gamma(p, v, h) (Eq. 5), and the NeuS sharpness s of Phi_s (Eq. 6).
+
+    With `cfg.deformation`, the grid and the decoder see the canonical point x_c = x + Delta(x, F_k)
+    instead of x, and with `cfg.kinematic_concat` off the decoder no longer sees F_k: the cables then
+    act only through the warp."""
 
     def __init__(self, cfg: FieldConfig, num_cables: int):
         super().__init__()
@@ -68,8 +100,16 @@ class KinematicSDFField(nn.Module):
         self.hash_grid = make_hash_grid(cfg.hash_grid)
         k_dims = [num_cables] + [cfg.kinematic_width] * (cfg.kinematic_depth - 1) + [cfg.kinematic_features]
         self.kinematic_encoder = _mlp(k_dims)
+        if cfg.kinematic_init == "he":
+            _he_init(self.kinematic_encoder)
+        self.deformation = None
+        if cfg.deformation:
+            self.deformation = DeformationField(
+                cfg.kinematic_features, cfg.deform_width, cfg.deform_depth, cfg.deform_frequencies
+            )
         xyz_dim = 3 if cfg.include_xyz else 0
-        in_dim = xyz_dim + self.hash_grid.output_dim + cfg.kinematic_features
+        self._concat_dim = cfg.kinematic_features if cfg.kinematic_concat else 0
+        in_dim = xyz_dim + self.hash_grid.output_dim + self._concat_dim
         s_dims = [in_dim] + [cfg.sdf_width] * (cfg.sdf_depth - 1) + [1 + cfg.geo_features]
         self.sdf_decoder = _mlp(s_dims, activation=lambda: nn.Softplus(beta=100))
         c_dims = [3 + 3 + cfg.geo_features] + [cfg.color_width] * (cfg.color_depth - 1) + [3]
@@ -110,8 +150,7 @@ class KinematicSDFField(nn.Module):
             a = (torch.rand(n_points // 64, num_cables, generator=gen) * 2 - 1).to(dev)
             f_k = self.kinematic_features(a).repeat_interleave(64, dim=0)
             f_g = torch.zeros(n_points, self.hash_grid.output_dim, device=dev)  # the grid starts at ~0
-            parts = [x, f_g, f_k] if self.cfg.include_xyz else [f_g, f_k]
-            sdf = self.sdf_decoder(torch.cat(parts, dim=-1))[:, 0]
+            sdf = self.sdf_decoder(self._decoder_input(x, f_g, f_k))[:, 0]
             err = sdf - (x.norm(dim=-1) - self.cfg.init_radius)
             opt.zero_grad(set_to_none=True)
             (err**2).mean().backward()
@@ -127,10 +166,15 @@ class KinematicSDFField(nn.Module):
 
     def sdf_and_features(self, x: torch.Tensor, f_k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """x: (N, 3) normalised points, f_k: (N, K) -> SDF (N,) in normalised units, h (N, G)."""
+        if self.deformation is not None:
+            x = x + self.deformation(x, f_k)
         f_g = self.hash_grid((x + 1.0) * 0.5)
-        parts = [x, f_g, f_k] if self.cfg.include_xyz else [f_g, f_k]
-        out = self.sdf_decoder(torch.cat(parts, dim=-1))
+        out = self.sdf_decoder(self._decoder_input(x, f_g, f_k))
         return out[:, 0], out[:, 1:]
+
+    def _decoder_input(self, x: torch.Tensor, f_g: torch.Tensor, f_k: torch.Tensor) -> torch.Tensor:
+        parts = ([x] if self.cfg.include_xyz else []) + [f_g] + ([f_k] if self.cfg.kinematic_concat else [])
+        return torch.cat(parts, dim=-1)
 
     def sdf(self, x: torch.Tensor, f_k: torch.Tensor) -> torch.Tensor:
         return self.sdf_and_features(x, f_k)[0]

@@ -10,7 +10,7 @@ from typing import Annotated
 
 import tyro
 
-from softnerf.config import PRESETS, Config, preset
+from softnerf.config import PRESETS, Config, preset, scale_schedule
 from softnerf.train.trainer import train_run
 
 
@@ -29,6 +29,9 @@ class TrainCommand:
     config_file: Annotated[Path | None, tyro.conf.arg(name="config")] = None
     """start from this saved config (e.g. RUN/config.json) instead of the preset; options still apply."""
     config: Annotated[Config, tyro.conf.arg(name="")] = dataclasses.field(default_factory=Config)
+    iters: int | None = None
+    """train this many iterations with the whole schedule (warm-up, coarse phase, cos-annealing, level
+    activation, error-map refreshes) scaled from the config's; --train.iters changes only the total."""
     device: str = "auto"
     """auto (CUDA when available), cpu or cuda."""
     resume: bool = False
@@ -56,9 +59,8 @@ def parse(args: list[str], prog: str = "softnerf train") -> TrainCommand:
 
 def train(args: list[str], prog: str = "softnerf train") -> None:
     cmd = parse(args, prog)
-    model = train_run(
-        cmd.data, cmd.out, cmd.config, device=cmd.device, resume=cmd.resume, progress=cmd.progress
-    )
+    cfg = cmd.config if cmd.iters is None else scale_schedule(cmd.config, cmd.iters)
+    model = train_run(cmd.data, cmd.out, cfg, device=cmd.device, resume=cmd.resume, progress=cmd.progress)
     err = model.meta.get("train_error", {})
     print(
         f"trained {model.method} for {model.meta.get('iterations')} iterations in "

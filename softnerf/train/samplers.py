@@ -1,4 +1,9 @@
-"""Pixel samplers: uniform, and the error-guided adaptive sampler of Sec. II-C.
+"""Pixel samplers: uniform, uniform inside the silhouette's box, and the error-guided adaptive sampler
+of Sec. II-C.
+
+The box sampler (ours) draws pixels uniformly from each image's silhouette bounding box, grown by a
+fraction of its size: the robot covers ~1.5 % of a frame, so uniform rays mostly see background. The
+trainer keeps uniform rays over the whole frame too, so the background is sampled sparsely, never not.
 
 Error-guided sampling: each training image keeps an error map E = |M_render - M_down| at 1/N of its
 resolution (M_down: the input mask averaged over N x N blocks; M_render: the model's mask rendered
@@ -23,6 +28,35 @@ class UniformPixelSampler:
         B = image_ids.shape[0]
         cols = torch.randint(0, self.width, (B, n), generator=generator)
         rows = torch.randint(0, self.height, (B, n), generator=generator)
+        ids = image_ids[:, None].expand(B, n)
+        return torch.stack([ids, cols, rows], dim=-1).reshape(-1, 3)
+
+
+class SilhouetteBoxSampler:
+    """Uniform pixels inside each image's silhouette box, (col0, row0, col1, row1) exclusive, grown on
+    every side by `margin` times the box's larger side (clipped to the image). An empty mask's box is
+    the whole image."""
+
+    def __init__(self, masks: torch.Tensor, margin: float):
+        n, height, width = masks.shape
+        boxes = torch.tensor([[0, 0, width, height]] * n, dtype=torch.long)
+        cols_any, rows_any = masks.amax(dim=1) > 0, masks.amax(dim=2) > 0  # (n, W), (n, H)
+        for i in range(n):
+            cols, rows = cols_any[i].nonzero()[:, 0], rows_any[i].nonzero()[:, 0]
+            if cols.numel() == 0:
+                continue
+            c0, c1, r0, r1 = int(cols[0]), int(cols[-1]) + 1, int(rows[0]), int(rows[-1]) + 1
+            grow = int(round(margin * max(c1 - c0, r1 - r0)))
+            boxes[i] = torch.tensor([max(0, c0 - grow), max(0, r0 - grow),
+                                     min(width, c1 + grow), min(height, r1 + grow)])  # fmt: skip
+        self.boxes = boxes
+
+    def sample(self, image_ids: torch.Tensor, n: int, generator: torch.Generator) -> torch.Tensor:
+        """-> (len(image_ids) * n, 3) rows of (image, column, row)."""
+        B = image_ids.shape[0]
+        c0, r0, c1, r1 = self.boxes[image_ids].unbind(-1)
+        cols = c0[:, None] + (torch.rand(B, n, generator=generator) * (c1 - c0)[:, None]).long()
+        rows = r0[:, None] + (torch.rand(B, n, generator=generator) * (r1 - r0)[:, None]).long()
         ids = image_ids[:, None].expand(B, n)
         return torch.stack([ids, cols, rows], dim=-1).reshape(-1, 3)
 

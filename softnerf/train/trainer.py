@@ -45,7 +45,7 @@ from softnerf.model.losses import psnr
 from softnerf.model.methods import RayOptions
 from softnerf.model.selfmodel import SelfModel
 from softnerf.render.rays import pixel_rays
-from softnerf.train.samplers import ErrorGuidedPixelSampler, UniformPixelSampler
+from softnerf.train.samplers import ErrorGuidedPixelSampler, SilhouetteBoxSampler, UniformPixelSampler
 from softnerf.utils import (
     atomic_write,
     atomic_write_text,
@@ -149,6 +149,9 @@ class Trainer:
             self.init_background()
         self.generator = torch.Generator().manual_seed(self.tcfg.seed)
         self.uniform = UniformPixelSampler(self.data.height, self.data.width)
+        self.box_sampler = (
+            SilhouetteBoxSampler(self.data.mask, self.tcfg.box_margin) if self.tcfg.box_rays else None
+        )
         self.error_sampler = ErrorGuidedPixelSampler(
             len(self.data),
             self.data.height,
@@ -156,11 +159,15 @@ class Trainer:
             self.tcfg.error_downsample,
             self.tcfg.error_floor,
         )
-        grid_params = [p for n, p in self.net.named_parameters() if "hash_grid" in n]
-        other = [p for n, p in self.net.named_parameters() if "hash_grid" not in n]
+        named = list(self.net.named_parameters())
+        grid_params = [p for n, p in named if "hash_grid" in n]
+        variance = [p for n, p in named if n == "field.variance" and self.tcfg.lr_variance is not None]
+        other = [p for n, p in named if "hash_grid" not in n and not any(p is v for v in variance)]
         groups = [{"params": other, "lr": self.tcfg.lr_mlp, "base_lr": self.tcfg.lr_mlp}]
         if grid_params:
             groups.append({"params": grid_params, "lr": self.tcfg.lr, "base_lr": self.tcfg.lr, "eps": 1e-15})
+        if variance:
+            groups.append({"params": variance, "lr": self.tcfg.lr_variance, "base_lr": self.tcfg.lr_variance})
         self.optimizer = torch.optim.Adam(groups, betas=(0.9, 0.99))
         self.iteration = 0
         self.elapsed = 0.0
@@ -198,12 +205,15 @@ class Trainer:
     def sample_batch(self, it: int) -> dict[str, torch.Tensor]:
         t = self.tcfg
         image_ids = torch.randint(0, len(self.data), (t.images_per_iter,), generator=self.generator)
+        parts, n_uniform = [], t.rays_per_image
         if self.use_error_guide(it):
-            guided = self.error_sampler.sample(image_ids, t.n_error_rays, self.generator)
-            uniform = self.uniform.sample(image_ids, t.rays_per_image - t.n_error_rays, self.generator)
-            idx = torch.cat([guided, uniform], dim=0)
-        else:
-            idx = self.uniform.sample(image_ids, t.rays_per_image, self.generator)
+            parts.append(self.error_sampler.sample(image_ids, t.n_error_rays, self.generator))
+            n_uniform -= t.n_error_rays
+        if self.box_sampler is not None:
+            parts.append(self.box_sampler.sample(image_ids, t.box_rays, self.generator))
+            n_uniform -= t.box_rays
+        parts.append(self.uniform.sample(image_ids, n_uniform, self.generator))
+        idx = torch.cat(parts, dim=0)
         img, col, row = idx.unbind(-1)
         rays_o, rays_d = pixel_rays(
             self.data.c2w[img], self.data.intrinsics[img], torch.stack([col, row], -1)
