@@ -5,8 +5,8 @@
 
 Rows (each a config made from the `fast` preset, trained with `--iters` and its schedule scaled):
 - `fast`: the preset as it is at this commit;
-- `paper_field`: the same budget with the field and sampling of the paper (F_k concatenated, PyTorch's
-  default init of the kinematic encoder, no silhouette-box rays, the NeuS sharpness at the MLP rate).
+- `paper_field`: the `fast` preset as it was before the precision levers (a2fa80f): no silhouette-box
+  rays, the NeuS sharpness at the MLP rate; the paper's field (F_k concatenated) in both.
 
 Each row trains in its own process (`softnerf train`, one thread unless `--threads`), then
 `softnerf eval` meshes every test configuration at `--resolution`^3 and scores it
@@ -31,10 +31,7 @@ from softnerf.utils import write_json
 ROOT = Path(__file__).resolve().parents[1]
 ROWS = {
     "fast": [],
-    "paper_field": [
-        "--field.kinematic-init", "torch", "--field.no-deformation", "--field.kinematic-concat",
-        "--train.box-rays", "0", "--train.lr-variance", "None",
-    ],
+    "paper_field": ["--train.box-rays", "0", "--train.lr-variance", "None"],
 }  # fmt: skip
 # (metric key, statistic, label, goal, direction) of the goal table
 GOALS = [

@@ -24,6 +24,7 @@ from softnerf import __version__
 # name -> ("module:function", one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("softnerf.data.commands:simulate", "simulate the trunk and write a multi-view dataset"),
+    "export": ("softnerf.data.export:export", "one configuration of a dataset as a nerfstudio scene"),
     "train": ("softnerf.train.commands:train", "train a self-model (SoftNeRF or TRBST) on a dataset"),
     "eval": ("softnerf.eval.commands:evaluate", "3D and 2D metrics of a trained model on a split"),
     "mesh": ("softnerf.eval.commands:mesh", "export the predicted mesh for given cable lengths"),

@@ -91,10 +91,10 @@ class FieldConfig:
     init_radius: float = 0.5  # geometric initialisation: a sphere of this radius in the unit scene box
     init_variance: float = 0.3  # NeuS: s = exp(10 * variance)
     init_fit_steps: int = 150  # regression steps that make the initial field exactly that sphere
-    # "he": the kinematic encoder starts with He-normal weights and zero biases, so F_k varies across
-    # cable settings as much as the cables do; "torch": PyTorch's default (uniform, variance
-    # 1/(3 fan_in)), through whose ReLU layers that variation shrinks ~2.5x each (26x in all at `fast`)
-    kinematic_init: Literal["he", "torch"] = "he"
+    # "torch": PyTorch's default init of the kinematic encoder (uniform, variance 1/(3 fan_in)), through
+    # whose ReLU layers F_k's variation across cable settings shrinks ~2.5x each (26x in all at `fast`);
+    # "he": He-normal weights, zero biases, which keep it (measured worse: docs/results/precision.md)
+    kinematic_init: Literal["he", "torch"] = "torch"
     # Cable conditioning. The paper's: F_k concatenated to the grid features (`kinematic_concat`).
     # Ours, off in the paper's preset: a cable-conditioned warp x_c = x + Delta(gamma(x), F_k) of each
     # point into a canonical body before the grid (as in D-NeRF), so a bend moves the shape the grid
@@ -316,6 +316,8 @@ def fast() -> Config:
         rays_per_image=64,
         images_per_iter=8,
         n_error_rays=32,  # the robot covers ~1.5% of a 200 px image: half the rays from the error PDF
+        box_rays=24,  # and most of the rest inside the silhouette's box (8 over the whole frame)
+        lr_variance=1e-2,  # a sharper surface sooner: the tip is a few pixels wide
         coarse_iters=100,
         error_refresh_every=200,
         error_refresh_images=256,

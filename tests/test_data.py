@@ -389,6 +389,32 @@ def test_frames_of_one_config_must_agree(tmp_path):
         load_dataset(root)
 
 
+def test_top_level_lens_terms_are_read_or_refused_as_a_frames_are(tmp_path):
+    """The shared intrinsics at the top of transforms.json reach `Camera.from_dict` whole: a top-level k3,
+    or nerfstudio's distortion_params, is read; a lens term it cannot model (k4) or a bad value is refused
+    in one line naming the file and the field, never dropped."""
+    root = tmp_path / "ds"
+    _write_standin(root, n_configs=1, n_views=2, size=16)
+    tf_path = root / "transforms.json"
+    _corrupt(root, lambda tf: tf.update(k3=0.004))
+    assert [f.camera.k3 for f in load_dataset(root).frames] == [0.004, 0.004]
+    _corrupt(root, lambda tf: (tf.pop("k3"), tf.update(distortion_params=[0.0, 0.0, 0.002, 0.0, 0.0, 0.0])))
+    assert [f.camera.k3 for f in load_dataset(root).frames] == [0.002, 0.002]
+    _corrupt(root, _frame(1, k3=0.001))  # a frame's own value wins, key by key
+    assert [f.camera.k3 for f in load_dataset(root).frames] == [0.002, 0.001]
+    for top, expect in [
+        ({"k4": 0.01}, "k4: 0.01 is not modelled"),
+        ({"k3": "0.004"}, "k3: not a number"),
+        ({"distortion_params": [0.0] * 4}, "distortion_params: 4 values"),
+    ]:
+        _corrupt(root, lambda tf, top=top: (tf.pop("distortion_params", None), tf.update(top)))
+        with pytest.raises(DatasetError) as info:
+            load_dataset(root)
+        message = str(info.value)
+        assert message.startswith(f"{tf_path}: {expect}") and "\n" not in message, message
+        _corrupt(root, lambda tf, top=top: [tf.pop(k) for k in top])
+
+
 # ---------------------------------------------------------------- sampling
 def test_cable_lengths_quasi_random_and_deterministic():
     rng = np.array([[0.17, 0.2], [0.17, 0.2], [0.16, 0.2], [0.18, 0.2]])
@@ -545,3 +571,30 @@ def test_simulate_command_line(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(args[:-2] + ["--test-configs", "2", "--overwrite"])
     assert "test_configs" in capsys.readouterr().err
+
+
+def test_simulate_another_robot_from_its_robot_json(tmp_path):
+    """`simulate --robot`: the 3-cable trunk of examples/robots (longer, thicker, 14 necks) gives a
+    3-cable dataset whose masks match its own meshes and whose robot.json is that spec."""
+    from softnerf.data.simulate import SimulateConfig
+    from softnerf.robot import TrunkSpec
+
+    robot = Path(__file__).resolve().parents[1] / "examples" / "robots" / "trunk3.json"
+    spec = TrunkSpec.load(robot)
+    cfg = SimulateConfig(tmp_path / "t3", preset="tiny", configs=3, views=3, resolution=48, test_configs=1,
+                         workers=1, robot=robot)  # fmt: skip
+    ds = load_dataset(simulate_dataset(cfg, progress=False))
+    assert ds.num_cables == 3 and len(ds.cable_names) == 3
+    assert TrunkSpec.from_dict(ds.robot) == spec
+    np.testing.assert_allclose(ds.cable_length_range, spec.cable_length_range)
+    tf = json.loads((ds.root / "transforms.json").read_text())
+    for i in (0, 4, 8):
+        frame = ds.frames[i]
+        mesh = trimesh.load(ds.mesh_path(frame.config), process=False)
+        assert _iou(_rasterise(mesh, tf["frames"][i], tf), ds.load_mask(frame)) >= 0.97
+        # the longer trunk reaches past the default one's 0.195 m
+    assert max(trimesh.load(ds.mesh_path(c), process=False).bounds[1, 0] for c in ds.configs()) > 0.2
+    with pytest.raises(FileNotFoundError, match="nope.json"):
+        simulate_dataset(SimulateConfig(tmp_path / "x", preset="tiny", robot=tmp_path / "nope.json"),
+                         progress=False)  # fmt: skip
+    assert not (tmp_path / "x").exists()

@@ -341,9 +341,12 @@ def test_deformation_starts_as_the_identity_and_moves_the_canonical_body():
     plain = SelfModel.create(plain_cfg, BOX, RANGE, device="cpu")
     field = warped.net.field
     x = torch.rand(200, 3) * 2 - 1
-    f_k = field.kinematic_features(torch.zeros(200, RANGE.shape[0]))
+    cables = torch.rand(200, RANGE.shape[0]) * 2 - 1
+    f_k = field.kinematic_features(cables)  # F_k, then the normalised cables the warp reads
+    assert f_k.shape == (200, cfg.field.kinematic_features + RANGE.shape[0])
+    assert torch.equal(f_k[:, cfg.field.kinematic_features :], cables)
     # a zero last layer: x_c = x, so the field is its sphere initialisation, for every cable setting
-    assert torch.count_nonzero(field.deformation(x, f_k)) == 0
+    assert torch.count_nonzero(field.deformation(x, cables)) == 0
     center = BOX.mean(axis=0)
     scale = (BOX[1] - BOX[0]).max() / 2
     r = cfg.field.init_radius * scale

@@ -51,7 +51,6 @@ from softnerf.data.real.poses import (
     SfMError,
     c2w_from_cam_from_world,
     cam_from_world_from_c2w,
-    intrinsics_from_colmap,
 )
 from softnerf.data.real.segment import ColorKey, GrabCut, make_segmenter, sam_prompts
 from softnerf.data.real.undistort import undistort
@@ -162,16 +161,6 @@ def test_pose_conversion_matches_pinhole_projection() -> None:
     uv_ours, _ = cam.project(points)
     np.testing.assert_allclose(uv_ours, uv_colmap, atol=1e-9)
     np.testing.assert_allclose(c2w_from_cam_from_world(cfw), c2w, atol=1e-12)
-
-
-def test_intrinsics_from_colmap_models() -> None:
-    assert intrinsics_from_colmap("SIMPLE_RADIAL", [500, 320, 240, -0.1], 640, 480) == {
-        "fx": 500.0, "fy": 500.0, "cx": 320.0, "cy": 240.0, "k1": -0.1, "k2": 0.0, "p1": 0.0, "p2": 0.0,
-    }  # fmt: skip
-    opencv = intrinsics_from_colmap("OPENCV", [500, 510, 320, 240, -0.1, 0.02, 0.001, -0.002], 640, 480)
-    assert (opencv["fy"], opencv["k2"], opencv["p1"], opencv["p2"]) == (510.0, 0.02, 0.001, -0.002)
-    with pytest.raises(SfMError, match="FISHEYE.*not supported"):
-        intrinsics_from_colmap("OPENCV_FISHEYE", [1, 2, 3, 4, 5, 6, 7, 8], 640, 480)
 
 
 def _ring(center: np.ndarray, n: int, radius: float, pitch_deg: float, up: np.ndarray) -> list[np.ndarray]:
@@ -326,6 +315,51 @@ def test_undistort_onto_the_pinhole_camera() -> None:
     after = np.abs(out[..., 0].astype(float) - expected)[core].max()
     before = np.abs(rgb[..., 0].astype(float) - expected)[core].max()
     assert after < 3.0 and before > 15.0  # the distortion was visible, and is gone
+
+
+@needs_real
+def test_undistort_moves_each_point_to_its_pinhole_projection_with_k3() -> None:
+    """With k3 (OpenCV's r^6 term) as strong as the others: a scene of small Gaussian spots around world
+    points, imaged by the distorted camera through `Camera.rays` (spots that peak at `Camera.project`),
+    lies after `undistort` where the pinhole camera projects those points. Spot centroids are read to
+    ~0.02 px (bilinear resampling of spots the barrel lens squeezes); leaving k3 out moves them ~1.9 px."""
+    w, h, sigma, r = 320, 240, 2.5, 9  # image, spot radius (pinhole px), centroid window half-width
+    c2w = look_at([0.3, -2.0, 0.8], [0.0, 0.0, 0.0])
+    cam = Camera(c2w=c2w, fx=260.0, fy=255.0, cx=161.3, cy=118.9, width=w, height=h,
+                 k1=-0.24, k2=0.07, p1=0.0011, p2=-0.0008, k3=-0.06)  # fmt: skip
+    pinhole = Camera(c2w=c2w, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, width=w, height=h)
+    no_k3 = Camera(c2w=c2w, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, width=w, height=h,
+                   k1=cam.k1, k2=cam.k2, p1=cam.p1, p2=cam.p2)  # fmt: skip
+    # World points on the pinhole camera's rays through a grid reaching the image corners.
+    grid = np.stack(np.meshgrid(np.linspace(10.0, w - 10.0, 9), np.linspace(10.0, h - 10.0, 7)), -1)
+    grid = grid.reshape(-1, 2)
+    origins, dirs = pinhole.rays(grid - 0.5)  # (col, row) pixel indices: pixel centres at +0.5
+    world = origins + dirs * np.linspace(1.0, 3.0, len(grid))[:, None]
+    uv_pinhole, _ = pinhole.project(world)
+    np.testing.assert_allclose(uv_pinhole, grid, atol=1e-9)
+    uv_distorted, _ = cam.project(world)
+    assert np.all((uv_distorted > r) & (uv_distorted < [w - r, h - r]))
+    assert np.max(np.abs(no_k3.project(world)[0] - uv_distorted)) > 1.0  # k3 matters here
+    # The distorted image: each pixel sees the scene where its ray meets the pinhole image plane.
+    o, d = cam.rays()
+    seen, _ = pinhole.project(o + d)
+    img = np.zeros(w * h)
+    for q in uv_pinhole:
+        img += np.exp(-np.sum((seen - q) ** 2, axis=1) / (2.0 * sigma**2))
+    rgb = np.repeat(img.reshape(h, w, 1), 3, axis=-1).astype(np.float32)
+    out, _, got = undistort(rgb, None, cam)
+    assert not got.has_distortion and (got.fx, got.fy, got.cx, got.cy) == (260.0, 255.0, 161.3, 118.9)
+
+    def centroid(image: np.ndarray, at: np.ndarray) -> np.ndarray:
+        c0, r0 = np.floor(at - r).astype(int)
+        win = image[r0 : r0 + 2 * r + 1, c0 : c0 + 2 * r + 1].astype(np.float64)
+        rows, cols = np.mgrid[r0 : r0 + 2 * r + 1, c0 : c0 + 2 * r + 1] + 0.5
+        return np.array([(cols * win).sum(), (rows * win).sum()]) / win.sum()
+
+    before = max(np.abs(centroid(rgb[..., 0], u) - u).max() for u in uv_distorted)
+    assert before < 0.1, f"distorted spots {before:.3f} px from Camera.project"  # warped by the lens: ~0.04
+    after = max(np.abs(centroid(out[..., 0], q) - q).max() for q in uv_pinhole)
+    assert after < 0.05, f"undistorted spots {after:.3f} px from the pinhole projection"
 
 
 # ---------------------------------------------------------------- the simulated capture, end to end

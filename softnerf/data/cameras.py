@@ -3,20 +3,43 @@
 Conventions (DESIGN.md): `c2w` is the camera-to-world matrix with OpenGL camera axes, +X right, +Y up,
 +Z back, so the camera looks along its -Z axis. Pixel (col, row) = (u, v) covers [u, u+1) x [v, v+1);
 its centre is (u + 0.5, v + 0.5). Rows grow downwards. Lens distortion is OpenCV's radial-tangential
-model (k1, k2, p1, p2) on the normalised image coordinates (x right, y down), as nerfstudio's
-`OPENCV` camera model.
+model (k1, k2, p1, p2, k3: the radial factor 1 + k1 r^2 + k2 r^4 + k3 r^6) on the normalised image
+coordinates (x right, y down), as nerfstudio's `OPENCV` camera model and COLMAP's SIMPLE_RADIAL, RADIAL,
+OPENCV and FULL_OPENCV (the latter with k4 = k5 = k6 = 0). Models and terms beyond it (fisheye,
+OpenCV's rational k4..k6, nerfstudio's 8th-order k4, thin prism) are refused by name, never dropped:
+`Camera.from_dict` for transforms.json fields, `colmap_intrinsics` for COLMAP cameras.
 """
 
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-_DISTORTION = ("k1", "k2", "p1", "p2")
+_DISTORTION = ("k1", "k2", "p1", "p2", "k3")  # OpenCV's order of distCoeffs
+
+# transforms.json `camera_model` values read (nerfstudio's perspective models; all use k1, k2, k3, p1, p2).
+NERFSTUDIO_MODELS: tuple[str, ...] = ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")
+# Every intrinsic field `Camera.from_dict` looks at (read, or refused when it is not zero): a reader that
+# takes shared intrinsics from the top level of a transforms.json should pass all of these on.
+NERFSTUDIO_INTRINSIC_KEYS: tuple[str, ...] = (
+    "camera_model", "fl_x", "fl_y", "cx", "cy", "w", "h",
+    "k1", "k2", "k3", "p1", "p2", "k4", "k5", "k6", "distortion_params",
+)  # fmt: skip
+_UNMODELLED_KEYS = {
+    "k4": "an r^8 radial term in nerfstudio's OPENCV model, a rational one in OpenCV's",
+    "k5": "OpenCV's rational k5",
+    "k6": "OpenCV's rational k6",
+}
+_NERFSTUDIO_OTHER_MODELS = {
+    "OPENCV_FISHEYE": "a fisheye: k1..k4 act on the ray angle",
+    "FISHEYE624": "a fisheye with 6 radial, 2 tangential and 4 thin-prism terms",
+    "EQUIRECTANGULAR": "a 360-degree panorama",
+}
 
 
 class CameraError(ValueError):
@@ -53,7 +76,8 @@ class Camera:
         fx, fy: focal lengths in pixels.
         cx, cy: principal point in pixels (the image centre is (width / 2, height / 2)).
         width, height: image size in pixels.
-        k1, k2, p1, p2: OpenCV distortion coefficients (0 = ideal pinhole).
+        k1, k2, p1, p2, k3: OpenCV distortion coefficients, in OpenCV's order (0 = ideal pinhole):
+            radial factor 1 + k1 r^2 + k2 r^4 + k3 r^6, tangential p1, p2.
     """
 
     c2w: np.ndarray
@@ -67,6 +91,7 @@ class Camera:
     k2: float = 0.0
     p1: float = 0.0
     p2: float = 0.0
+    k3: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "c2w", _as_pose(self.c2w))
@@ -113,24 +138,39 @@ class Camera:
         return np.stack([cols.ravel(), rows.ravel()], axis=1)
 
     def _distort(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised undistorted (x, y) -> distorted, OpenCV's model (x right, y down)."""
         r2 = x * x + y * y
-        radial = 1.0 + self.k1 * r2 + self.k2 * r2 * r2
+        radial = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3))
         xd = x * radial + 2.0 * self.p1 * x * y + self.p2 * (r2 + 2.0 * x * x)
         yd = y * radial + self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * x * y
         return xd, yd
 
     def _undistort(
-        self, xd: np.ndarray, yd: np.ndarray, iterations: int = 20
+        self, xd: np.ndarray, yd: np.ndarray, iterations: int = 20, tol: float = 1e-15
     ) -> tuple[np.ndarray, np.ndarray]:
-        # Fixed-point inversion of the radial-tangential model (as OpenCV's undistortPoints).
+        """Normalised distorted (xd, yd) -> undistorted: Newton's method on `_distort` from (xd, yd),
+        stopping once every step is below `tol` (normalised units). Inside the lens's invertible zone it
+        converges to rounding error in a few steps; beyond the fold of a strong distortion (where the
+        model is no longer one-to-one) the result is whatever the iterations reach."""
+        k1, k2, k3, p1, p2 = self.k1, self.k2, self.k3, self.p1, self.p2
         x, y = xd.copy(), yd.copy()
         for _ in range(iterations):
             r2 = x * x + y * y
-            radial = 1.0 + self.k1 * r2 + self.k2 * r2 * r2
-            dx = 2.0 * self.p1 * x * y + self.p2 * (r2 + 2.0 * x * x)
-            dy = self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * x * y
-            x = (xd - dx) / radial
-            y = (yd - dy) / radial
+            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            d_radial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
+            fx = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
+            fy = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
+            jxx = radial + 2.0 * x * x * d_radial + 2.0 * p1 * y + 6.0 * p2 * x
+            jyy = radial + 2.0 * y * y * d_radial + 6.0 * p1 * y + 2.0 * p2 * x
+            jxy = 2.0 * x * y * d_radial + 2.0 * p1 * x + 2.0 * p2 * y  # = jyx
+            det = jxx * jyy - jxy * jxy
+            ok = np.abs(det) > 1e-12
+            det = np.where(ok, det, 1.0)
+            step_x = np.where(ok, (fx * jyy - fy * jxy) / det, 0.0)
+            step_y = np.where(ok, (fy * jxx - fx * jxy) / det, 0.0)
+            x, y = x - step_x, y - step_y
+            if not np.any(np.abs(step_x) > tol) and not np.any(np.abs(step_y) > tol):
+                break
         return x, y
 
     def rays(self, pixels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -189,8 +229,9 @@ class Camera:
 
     # ---------------------------------------------------------------- serialisation
     def intrinsics_dict(self) -> dict[str, Any]:
-        """The nerfstudio intrinsic fields (camera_model, fl_x, fl_y, cx, cy, w, h, k1, k2, p1, p2)."""
-        return {
+        """The nerfstudio intrinsic fields (camera_model, fl_x, fl_y, cx, cy, w, h, k1, k2, p1, p2, and
+        k3 when it is not zero)."""
+        out = {
             "camera_model": "OPENCV",
             "fl_x": self.fx,
             "fl_y": self.fy,
@@ -198,8 +239,11 @@ class Camera:
             "cy": self.cy,
             "w": self.width,
             "h": self.height,
-            **{k: getattr(self, k) for k in _DISTORTION},
+            **{k: getattr(self, k) for k in ("k1", "k2", "p1", "p2")},
         }
+        if self.k3 != 0.0:
+            out["k3"] = self.k3
+        return out
 
     def to_dict(self) -> dict[str, Any]:
         """nerfstudio fields: intrinsics plus `transform_matrix` (camera-to-world, OpenGL)."""
@@ -207,28 +251,42 @@ class Camera:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], defaults: dict[str, Any] | None = None) -> Camera:
-        """Build a camera from nerfstudio fields; missing intrinsics are taken from `defaults`.
+        """Build a camera from nerfstudio fields; missing intrinsics are taken from `defaults` (the
+        transforms.json top level; a frame's own field wins, one by one).
+
+        Reads `camera_model` (one of NERFSTUDIO_MODELS), fl_x, fl_y, cx, cy, w, h, k1, k2, k3, p1, p2, and
+        nerfstudio's `distortion_params` list [k1, k2, k3, k4, p1, p2]. Refuses, rather than drops, what
+        this camera cannot model: another camera_model (fisheye, panorama), a non-zero k4 / k5 / k6, a
+        `distortion_params` of another length, or one that contradicts k1..p2 given beside it.
 
         Raises:
-            CameraError: a field is missing or invalid (the message names it).
+            CameraError: a field is missing, invalid or not modelled (the message starts with its name).
         """
-        merged = {**(defaults or {}), **d}
+        frame = _expand_distortion_params(d, "")
+        top = _expand_distortion_params(defaults or {}, " (top level)")
+        merged = {**top, **frame}
         model = merged.get("camera_model", "OPENCV")
-        if model not in ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE"):
-            raise CameraError(f"camera_model: unsupported camera model {model!r} (OPENCV or PINHOLE)")
+        if model not in NERFSTUDIO_MODELS:
+            what = _NERFSTUDIO_OTHER_MODELS.get(model) if isinstance(model, str) else None
+            raise CameraError(
+                f"camera_model: {model!r}{f' ({what})' if what else ''} is not modelled; softnerf reads "
+                f"{', '.join(NERFSTUDIO_MODELS)} (pinhole with k1, k2, k3, p1, p2): undistort the images "
+                "onto a pinhole camera first"
+            )
         missing = [k for k in ("fl_x", "cx", "cy", "w", "h", "transform_matrix") if k not in merged]
         if missing:
             raise CameraError(f"{', '.join(missing)}: missing")
         values: dict[str, float] = {}
-        for key in ("fl_x", "fl_y", "cx", "cy", "w", "h", *_DISTORTION):
-            if key not in merged:
-                continue
-            try:
-                values[key] = float(merged[key])
-            except (TypeError, ValueError):
-                raise CameraError(f"{key}: not a number ({merged[key]!r})") from None
-            if not math.isfinite(values[key]):
-                raise CameraError(f"{key}: must be finite, got {merged[key]!r}")
+        for key in ("fl_x", "fl_y", "cx", "cy", "w", "h", *_DISTORTION, *_UNMODELLED_KEYS):
+            if key in merged:
+                values[key] = _finite_number(merged[key], key if key in frame else f"{key} (top level)")
+        for key, what in _UNMODELLED_KEYS.items():
+            if values.get(key, 0.0) != 0.0:
+                at = key if key in frame else f"{key} (top level)"
+                raise CameraError(
+                    f"{at}: {values[key]!r} is not modelled ({what}); softnerf's lens model is OpenCV's "
+                    "k1, k2, k3, p1, p2: undistort the images onto a pinhole camera first"
+                )
         return cls(
             c2w=_as_pose(merged["transform_matrix"], "transform_matrix"),
             fx=values["fl_x"],
@@ -239,6 +297,114 @@ class Camera:
             height=values["h"],
             **{k: values.get(k, 0.0) for k in _DISTORTION},
         )
+
+
+def _finite_number(value: Any, name: str) -> float:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise CameraError(f"{name}: not a number ({value!r:.80})")
+    out = float(value)
+    if not math.isfinite(out):
+        raise CameraError(f"{name}: must be finite, got {value!r}")
+    return out
+
+
+_DISTORTION_PARAMS_ORDER = ("k1", "k2", "k3", "k4", "p1", "p2")  # nerfstudio's get_distortion_params
+
+
+def _expand_distortion_params(level: dict[str, Any], where: str) -> dict[str, Any]:
+    """One level (a frame, or the top level) with nerfstudio's `distortion_params` [k1, k2, k3, k4, p1, p2]
+    spelled out as keys; keys given beside it must agree with it."""
+    if "distortion_params" not in level:
+        return dict(level)
+    name = f"distortion_params{where}"
+    params = level["distortion_params"]
+    if not isinstance(params, (list, tuple)):
+        raise CameraError(f"{name}: expected a list [k1, k2, k3, k4, p1, p2], got {params!r:.80}")
+    if len(params) != len(_DISTORTION_PARAMS_ORDER):
+        raise CameraError(
+            f"{name}: {len(params)} values; softnerf reads nerfstudio's 6 [k1, k2, k3, k4, p1, p2] of a "
+            "perspective camera (other layouts, e.g. FISHEYE624's 12, are not modelled)"
+        )
+    out = {k: v for k, v in level.items() if k != "distortion_params"}
+    for key, value in zip(_DISTORTION_PARAMS_ORDER, params):
+        value = _finite_number(value, f"{name}[{_DISTORTION_PARAMS_ORDER.index(key)}] ({key})")
+        if key in out and _finite_number(out[key], f"{key}{where}") != value:
+            raise CameraError(f"{name}: its {key} = {value!r} contradicts {key}{where} = {out[key]!r}")
+        out[key] = value
+    return out
+
+
+# COLMAP's camera models read, with their parameters in COLMAP's order (src/colmap/sensor/models.h;
+# pycolmap's Camera.params_info lists the same).
+COLMAP_PARAMS: dict[str, tuple[str, ...]] = {
+    "SIMPLE_PINHOLE": ("f", "cx", "cy"),
+    "PINHOLE": ("fx", "fy", "cx", "cy"),
+    "SIMPLE_RADIAL": ("f", "cx", "cy", "k"),
+    "RADIAL": ("f", "cx", "cy", "k1", "k2"),
+    "OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"),
+    "FULL_OPENCV": ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"),
+}
+_COLMAP_RATIONAL = ("k4", "k5", "k6")  # FULL_OPENCV's denominator 1 + k4 r^2 + k5 r^4 + k6 r^6
+_COLMAP_NOT_MODELLED = {
+    "OPENCV_FISHEYE": "a fisheye: k1..k4 act on the ray angle",
+    "SIMPLE_RADIAL_FISHEYE": "an equidistant fisheye",
+    "RADIAL_FISHEYE": "an equidistant fisheye",
+    "SIMPLE_FISHEYE": "an equidistant fisheye",
+    "FISHEYE": "an equidistant fisheye",
+    "THIN_PRISM_FISHEYE": "a fisheye with thin-prism terms",
+    "RAD_TAN_THIN_PRISM_FISHEYE": "a fisheye with thin-prism terms",
+    "FOV": "the arctan field-of-view lens model",
+    "SIMPLE_DIVISION": "the division distortion model",
+    "DIVISION": "the division distortion model",
+    "EUCM": "the extended unified fisheye model",
+    "EQUIRECTANGULAR": "a 360-degree panorama",
+}
+
+
+def colmap_intrinsics(model: str, params: Sequence[float]) -> dict[str, float]:
+    """`Camera` keyword arguments (fx, fy, cx, cy, k1, k2, p1, p2, k3) of a COLMAP camera.
+
+    Reads the models of COLMAP_PARAMS (FULL_OPENCV only with k4 = k5 = k6 = 0: the rational model is not
+    modelled) and refuses every other one by name. COLMAP and this module both put the centre of the
+    top-left pixel at (0.5, 0.5), so cx, cy carry over unchanged.
+
+    Raises:
+        CameraError: the model, or a parameter of it, cannot be modelled (the message names it).
+    """
+    names = COLMAP_PARAMS.get(model)
+    if names is None:
+        what = _COLMAP_NOT_MODELLED.get(model, "not a COLMAP model softnerf knows")
+        raise CameraError(
+            f"model: {model!r} ({what}) is not modelled; softnerf reads COLMAP's {', '.join(COLMAP_PARAMS)} "
+            "(FULL_OPENCV with k4 = k5 = k6 = 0): undistort the images with "
+            "COLMAP's image_undistorter first, or run SfM with one of these"
+        )
+    values = [_finite_number(v, f"params[{i}]") for i, v in enumerate(params)]
+    if len(values) != len(names):
+        raise CameraError(
+            f"params: COLMAP's {model} has {len(names)} parameters ({', '.join(names)}), got {len(values)}"
+        )
+    v = dict(zip(names, values))
+    rational = {k: v[k] for k in _COLMAP_RATIONAL if v.get(k, 0.0) != 0.0}
+    if rational:
+        given = ", ".join(f"{k} = {x!r}" for k, x in rational.items())
+        raise CameraError(
+            f"params: {model}'s {given} is not modelled (the rational radial denominator "
+            "1 + k4 r^2 + k5 r^4 + k6 r^6); softnerf's lens model is OpenCV's k1, k2, k3, p1, p2: undistort "
+            "the images with COLMAP's image_undistorter first, or calibrate with OPENCV"
+        )
+    f = v.get("f")
+    return {
+        "fx": v.get("fx", f),
+        "fy": v.get("fy", f),
+        "cx": v["cx"],
+        "cy": v["cy"],
+        "k1": v.get("k1", v.get("k", 0.0)),
+        "k2": v.get("k2", 0.0),
+        "p1": v.get("p1", 0.0),
+        "p2": v.get("p2", 0.0),
+        "k3": v.get("k3", 0.0),
+    }
 
 
 def look_at(

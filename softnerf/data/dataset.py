@@ -11,12 +11,19 @@ Layout::
     robot.json        the robot description that produced the data (simulated data)
 
 `transforms.json` holds the shared intrinsics at the top level (`camera_model`, `fl_x`, `fl_y`, `cx`,
-`cy`, `w`, `h`, `k1`, `k2`, `p1`, `p2`; a frame may override any of them), `cable_names`,
+`cy`, `w`, `h`, `k1`, `k2`, `p1`, `p2`, and `k3` when it is not zero; a frame may override any of them,
+and both levels are read alike: `Camera.from_dict`, which refuses a lens it cannot model), `cable_names`,
 `cable_length_range` ([min, max] per cable, metres), `scene_box` ([[xmin, ymin, zmin], [xmax, ymax,
 zmax]], metres), `configs` (one record per configuration: id, cable lengths, split, mesh path and
 whatever else the producer knows), and `frames`, each with `file_path`, `mask_path`,
 `transform_matrix` (camera-to-world, OpenGL axes), `cable_lengths`, `config`, `split` and optionally
-`depth_path` and `view`.
+`depth_file_path` (datasets of format 1 called it `depth_path`; still read) and `view`.
+
+For nerfstudio's own parser (`nerfstudio_keys`; nerfstudio 1.1.5, `Nerfstudio._generate_dataparser_outputs`
+in nerfstudio/data/dataparsers/nerfstudio_dataparser.py) the top level also holds `train_filenames`,
+`val_filenames`, `test_filenames` (it ignores a per-frame `split`), `orientation_override` ("none") and
+`depth_unit_scale_factor` with its meaning in `depth_unit`; an imported capture adds `applied_transform`
+and `ply_file_path` (softnerf.data.real.importer).
 
 Masks are read in any of the common encodings (`decode_mask`): 0/255, 0/1, soft (thresholded at half
 scale), 8- or 16-bit, grey, colour or alpha; a mask that looks inverted (most of the image border is
@@ -45,7 +52,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from softnerf.data.cameras import Camera, CameraError
+from softnerf.data.cameras import NERFSTUDIO_INTRINSIC_KEYS, Camera, CameraError
 from softnerf.utils import (
     atomic_write_text,
     check_writable,
@@ -61,10 +68,18 @@ from softnerf.utils import (
 
 log = logging.getLogger(__name__)
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: depth_file_path (was depth_path), the nerfstudio split lists, orientation_override
 SPLITS: tuple[str, ...] = ("train", "val", "test")
 DEPTH_UNIT_SCALE = 1e-4  # metres per unit of the 16-bit depth PNGs (0.1 mm, up to 6.5 m)
-INTRINSIC_KEYS = ("camera_model", "fl_x", "fl_y", "cx", "cy", "w", "h", "k1", "k2", "p1", "p2")
+DEPTH_UNIT = (
+    "depth_file_path PNGs: uint16, depth along the camera's viewing axis (z-depth, not ray length) in "
+    "units of depth_unit_scale_factor metres; 0 = no surface. nerfstudio takes the unit from its own "
+    "option (default 1e-3, millimetres): pass --depth-unit-scale-factor with this value"
+)
+DEPTH_KEYS = ("depth_file_path", "depth_path")  # nerfstudio's name first; format 1 wrote depth_path
+# Top-level fields passed to every frame's camera: all that `Camera.from_dict` reads or refuses (k3, k4..k6,
+# distortion_params included), so a shared lens term is never dropped unread.
+INTRINSIC_KEYS = NERFSTUDIO_INTRINSIC_KEYS
 CABLE_RANGE_TOLERANCE = 1e-6  # metres a frame's cable length may lie outside cable_length_range
 INVERTED_BORDER_SHARE = 0.5  # a mask whose border is more "robot" than this is taken as inverted
 
@@ -90,6 +105,7 @@ class Frame:
         config: integer id of the configuration (actuation).
         split: "train", "val" or "test".
         depth_path: absolute path of the 16-bit depth PNG, or None.
+        depth_key: the transforms.json field it came from ("depth_file_path", or format 1's "depth_path").
     """
 
     index: int
@@ -100,6 +116,7 @@ class Frame:
     config: int
     split: str
     depth_path: Path | None = None
+    depth_key: str = "depth_file_path"
 
 
 @dataclass(eq=False)
@@ -166,8 +183,9 @@ class Dataset:
         if frame.depth_path is None:
             return None
         scale = float(self.meta.get("depth_unit_scale_factor", DEPTH_UNIT_SCALE))
-        raw = _read_image(frame.depth_path, "depth_path", lambda im: np.asarray(im).astype(np.float32))
-        _check_shape(raw.shape[:2], frame.camera, frame.depth_path, "depth_path")
+        key = frame.depth_key
+        raw = _read_image(frame.depth_path, key, lambda im: np.asarray(im).astype(np.float32))
+        _check_shape(raw.shape[:2], frame.camera, frame.depth_path, key)
         return np.where(raw > 0, raw * scale, np.inf).astype(np.float32)
 
     def check_files(self, frames: list[Frame] | None = None) -> None:
@@ -353,7 +371,7 @@ def _image_size(path: Path, where: str) -> tuple[int, int]:
         raise DatasetError(f"{where}: cannot read image {path} ({type(exc).__name__}: {exc})") from None
 
 
-_NUMERIC_INTRINSICS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "k1", "k2", "p1", "p2")
+_NUMERIC_INTRINSICS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "k1", "k2", "k3", "p1", "p2", "k4", "k5", "k6")
 
 
 def _check_intrinsics(rec: dict[str, Any], defaults: dict[str, Any], where: str, tf_path: Path) -> None:
@@ -381,6 +399,16 @@ def _check_intrinsics(rec: dict[str, Any], defaults: dict[str, Any], where: str,
     pose = rec.get("transform_matrix")
     if "transform_matrix" in rec and not (isinstance(pose, list) and _all_numbers(pose)):
         raise DatasetError(f"{where}.transform_matrix: not a matrix of numbers ({pose!r:.80})")
+
+
+def camera_error_at(exc: ValueError, tf_path: Path, where: str) -> str:
+    """A `Camera.from_dict` error placed in its transforms.json: a top-level field's (the message starts
+    "<field> (top level)") as `<tf_path>: <field>: ...`, a frame's own as `<where>.<field>: ...`."""
+    message = str(exc)
+    name, sep, rest = message.partition(": ")
+    if sep and " (top level)" in name:
+        return f"{tf_path}: {name.replace(' (top level)', '')}: {rest}"
+    return f"{where}.{message}"
 
 
 def _relative_path(rec: dict[str, Any], key: str, where: str, required: bool) -> str | None:
@@ -438,12 +466,13 @@ def load_dataset(root: str | os.PathLike[str], check_images: bool = True) -> Dat
             raise DatasetError(f"{where}: expected a JSON object")
         file_rel = _relative_path(rec, "file_path", where, required=True)
         mask_rel = _relative_path(rec, "mask_path", where, required=False)
-        depth_rel = _relative_path(rec, "depth_path", where, required=False)
+        depth_key = next((k for k in DEPTH_KEYS if k in rec), DEPTH_KEYS[0])
+        depth_rel = _relative_path(rec, depth_key, where, required=False)
         _check_intrinsics(rec, defaults, where, tf_path)
         try:
             camera = Camera.from_dict(rec, defaults)
         except CameraError as exc:
-            raise DatasetError(f"{where}.{exc}") from None
+            raise DatasetError(camera_error_at(exc, tf_path, where)) from None
         if not (0 <= camera.cx <= camera.width and 0 <= camera.cy <= camera.height):
             raise DatasetError(
                 f"{where}: cx, cy: the principal point ({camera.cx:g}, {camera.cy:g}) lies outside the "
@@ -480,7 +509,7 @@ def load_dataset(root: str | os.PathLike[str], check_images: bool = True) -> Dat
             for key, path in (
                 ("file_path", image_path),
                 ("mask_path", mask_path),
-                ("depth_path", depth_path),
+                (depth_key, depth_path),
             ):
                 if path is None:
                     continue
@@ -490,7 +519,7 @@ def load_dataset(root: str | os.PathLike[str], check_images: bool = True) -> Dat
                         f"{where}.{key}: {path.name} is {w}x{h} but the camera (w, h) is "
                         f"{camera.width}x{camera.height}"
                     )
-        frames.append(Frame(i, image_path, mask_path, camera, lengths, config, split, depth_path))
+        frames.append(Frame(i, image_path, mask_path, camera, lengths, config, split, depth_path, depth_key))
 
     assert n_cables is not None
     cable_names = list(meta.get("cable_names") or [f"cable{k}" for k in range(n_cables)])
@@ -582,6 +611,33 @@ def encode_depth(depth: np.ndarray, scale: float = DEPTH_UNIT_SCALE) -> np.ndarr
     return np.clip(units, 0, np.iinfo(np.uint16).max).astype(np.uint16)
 
 
+def write_point_cloud(path: Path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
+    """Write (P, 3) points with (P, 3) uint8 colours (None or empty: grey) as a binary PLY: float x, y, z
+    and uchar red, green, blue, the vertex properties nerfstudio's point loader reads (open3d)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if colors is None or len(colors) == 0:
+        colors = np.full(points.shape, 128, dtype=np.uint8)
+    colors = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
+    if len(colors) != len(points):
+        raise ValueError(f"colors: {len(colors)} colours for {len(points)} points")
+    if not np.all(np.isfinite(points)):
+        raise ValueError("points: contain NaN or inf")
+    vertex = np.empty(
+        len(points), dtype=[(k, "<f4") for k in "xyz"] + [(k, "u1") for k in ("red", "green", "blue")]
+    )
+    for i, k in enumerate("xyz"):
+        vertex[k] = points[:, i]
+    for i, k in enumerate(("red", "green", "blue")):
+        vertex[k] = colors[:, i]
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {len(points)}\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
+    Path(path).write_bytes(header.encode("ascii") + vertex.tobytes())
+
+
 def _dumps(value: Any, indent: int = 0) -> str:
     """JSON with objects spread over lines but every list of numbers, and every element of a list of
     objects (e.g. a frame), on one line: readable and a fraction of `indent=2`'s size."""
@@ -644,6 +700,66 @@ def recover_target(out: str | os.PathLike[str]) -> list[str]:
     for message in said:
         log.warning("%s", message)
     return said
+
+
+def nerfstudio_keys(frames: list[dict[str, Any]]) -> dict[str, Any]:
+    """The top-level transforms.json fields that make nerfstudio's own parser read a dataset right, from
+    the frame records (`file_path`, `split`, `config`, in file order).
+
+    What nerfstudio 1.1.5 does with them (`Nerfstudio._generate_dataparser_outputs`,
+    nerfstudio/data/dataparsers/nerfstudio_dataparser.py):
+
+    - `train_filenames`, `val_filenames`, `test_filenames`: it ignores a per-frame `split`, and without
+      these lists splits 90/10 by sorted file name. With them it loads, for the split it is asked for
+      ("train" to train, "val" for ns-train's evaluations, "test" for ns-eval), the frames whose
+      `file_path` is in the list, both resolved against the dataset folder by `_get_fname`: the lists
+      hold the frames' `file_path` strings as written. Once one list exists, a split without its list
+      is a RuntimeError, so all three are written.
+      train: every `split: train` frame. val: the `split: val` frames if any, else one view of each
+      training configuration (the i-th configuration's i-th view, modulo its views, so the angles
+      rotate); those frames stay in train and keep `split: train`: softnerf trains on every train frame,
+      and the val list is only nerfstudio's view of the training progress. test: the `split: test`
+      frames (held-out configurations), or the val list when there are none (an empty list would give
+      nerfstudio an empty evaluation set).
+    - `orientation_override: "none"`: replaces the parser's `orientation_method` (default "up", which
+      rotates the mean camera up vector onto +Z): no rotation; our +Z is already up.
+
+    nerfstudio still centres the cameras (`center_method`, default "poses": minus the mean camera
+    position, in `camera_utils.auto_orient_and_center_poses`) and scales them into [-1, 1]
+    (`auto_scale_poses`, default True); transforms.json cannot turn either off. To keep the metric
+    frame (metres, the robot's base at the origin): `ns-train METHOD nerfstudio-data --data DATASET
+    --center-method none --auto-scale-poses False` (`--scale-factor` stays 1.0). Its scene box is then
+    [-scene_scale, scene_scale]^3 metres around our origin (`--scene-scale`, default 1.0, holds the trunk).
+    Depth methods also need `--depth-unit-scale-factor` set to our `depth_unit_scale_factor` (see
+    DEPTH_UNIT): nerfstudio takes the unit from that option only.
+
+    A multi-configuration dataset is no static scene: nerfstudio reads it right, but a NeRF of it
+    blurs the shapes together; `softnerf export nerfstudio` writes one configuration as a scene.
+    """
+    by_split = {name: [f for f in frames if f.get("split") == name] for name in SPLITS}
+    train = [f["file_path"] for f in by_split["train"]]
+    val = [f["file_path"] for f in by_split["val"]]
+    if not val:
+        views: dict[int, list[str]] = {}
+        for f in by_split["train"]:
+            views.setdefault(int(f["config"]), []).append(f["file_path"])
+        val = [paths[i % len(paths)] for i, (_, paths) in enumerate(sorted(views.items()))]
+    test = [f["file_path"] for f in by_split["test"]]
+    val = val or test
+    return {
+        "orientation_override": "none",
+        "train_filenames": train,
+        "val_filenames": val,
+        "test_filenames": test or val,
+        "nerfstudio_notes": {
+            "val_filenames": "split=val frames, else one view per training configuration, also in "
+            "train_filenames (softnerf trains on every split=train frame)",
+            "test_filenames": "split=test frames (held-out configurations), else val_filenames",
+            "metric_frame": "ns-train ... nerfstudio-data --center-method none --auto-scale-poses False",
+            "mask_path": "the robot's silhouette (255 = robot), not nerfstudio's pixels-to-use mask; "
+            "softnerf export nerfstudio writes one configuration for nerfstudio",
+        },
+    }
 
 
 class DatasetWriter:
@@ -765,8 +881,9 @@ class DatasetWriter:
             record["view"] = int(view)
         depth_rel = self._store(depth, "depth", name, encode_depth)
         if depth_rel is not None:
-            record["depth_path"] = depth_rel
+            record["depth_file_path"] = depth_rel  # nerfstudio's name (format 1 wrote depth_path)
             self.meta.setdefault("depth_unit_scale_factor", DEPTH_UNIT_SCALE)
+            self.meta.setdefault("depth_unit", DEPTH_UNIT)
         if per_frame_intrinsics:
             record.update(camera.intrinsics_dict())
         record["_intrinsics"] = camera.intrinsics_dict()
@@ -818,6 +935,7 @@ class DatasetWriter:
             }
         )
         top.update(self.meta)
+        top.update(nerfstudio_keys(frames))
         top["configs"] = [self.configs[k] for k in sorted(self.configs)]
         top["frames"] = frames
         return top

@@ -99,7 +99,9 @@ class SimulateConfig:
     workers: int | None = None
     """processes for mechanics and rendering (default: up to 2)."""
     depth: bool = False
-    """also write 16-bit depth PNGs (depth/, nerfstudio's depth format)."""
+    """also write depth maps: depth/*.png, 16-bit, depth along each camera's viewing axis in units of 0.1 mm
+    (transforms.json: depth_file_path per frame, depth_unit_scale_factor = 1e-4 metres per unit, 0 = no
+    surface); nerfstudio reads them with --depth-unit-scale-factor 1e-4 (its default 1e-3 is millimetres)."""
     robot: Path | None = None
     """a robot.json (`TrunkSpec`: geometry, material, cables, any cable count) to simulate instead of
     the default 4-cable trunk; a dataset's own robot.json is one."""

@@ -141,6 +141,7 @@ def scaled_camera(camera: Camera, width: int) -> Camera:
         k2=camera.k2,
         p1=camera.p1,
         p2=camera.p2,
+        k3=camera.k3,
     )
 
 

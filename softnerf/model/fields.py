@@ -69,21 +69,22 @@ def _mlp(dims: list[int], activation: type[nn.Module] = nn.ReLU) -> nn.Sequentia
 
 
 class DeformationField(nn.Module):
-    """Delta(x, F_k): the offset that takes an observed point into the canonical body, x_c = x + Delta.
-    A small MLP on gamma(x) (a low-frequency positional encoding: a bend is smooth in space) and F_k.
-    Its last layer starts at zero, so training starts from the identity warp."""
+    """Delta(x, A): the offset that takes an observed point into the canonical body, x_c = x + Delta.
+    A small MLP on gamma(x) (a low-frequency positional encoding: a bend is smooth in space) and the
+    normalised cable lengths A themselves (the MLP is its own cable encoder). Its last layer starts at
+    zero, so training starts from the identity warp."""
 
-    def __init__(self, kinematic_features: int, width: int, depth: int, n_frequencies: int):
+    def __init__(self, num_cables: int, width: int, depth: int, n_frequencies: int):
         super().__init__()
         self.encoding = PositionalEncoding(3, n_frequencies)
-        dims = [self.encoding.output_dim + kinematic_features] + [width] * (depth - 1) + [3]
+        dims = [self.encoding.output_dim + num_cables] + [width] * (depth - 1) + [3]
         self.mlp = _mlp(dims, activation=lambda: nn.Softplus(beta=100))
         _he_init(self.mlp)
         nn.init.zeros_(self.mlp[-1].weight)
         nn.init.zeros_(self.mlp[-1].bias)
 
-    def forward(self, x: torch.Tensor, f_k: torch.Tensor) -> torch.Tensor:
-        return self.mlp(torch.cat([self.encoding(x), f_k], dim=-1))
+    def forward(self, x: torch.Tensor, cables_normalized: torch.Tensor) -> torch.Tensor:
+        return self.mlp(torch.cat([self.encoding(x), cables_normalized], dim=-1))
 
 
 class KinematicSDFField(nn.Module):
@@ -105,7 +106,7 @@ class KinematicSDFField(nn.Module):
         self.deformation = None
         if cfg.deformation:
             self.deformation = DeformationField(
-                cfg.kinematic_features, cfg.deform_width, cfg.deform_depth, cfg.deform_frequencies
+                num_cables, cfg.deform_width, cfg.deform_depth, cfg.deform_frequencies
             )
         xyz_dim = 3 if cfg.include_xyz else 0
         self._concat_dim = cfg.kinematic_features if cfg.kinematic_concat else 0
@@ -148,7 +149,7 @@ class KinematicSDFField(nn.Module):
         for _ in range(steps):
             x = (torch.rand(n_points, 3, generator=gen) * 2 - 1).to(dev)
             a = (torch.rand(n_points // 64, num_cables, generator=gen) * 2 - 1).to(dev)
-            f_k = self.kinematic_features(a).repeat_interleave(64, dim=0)
+            f_k = self.kinematic_encoder(a).repeat_interleave(64, dim=0)
             f_g = torch.zeros(n_points, self.hash_grid.output_dim, device=dev)  # the grid starts at ~0
             sdf = self.sdf_decoder(self._decoder_input(x, f_g, f_k))[:, 0]
             err = sdf - (x.norm(dim=-1) - self.cfg.init_radius)
@@ -161,13 +162,18 @@ class KinematicSDFField(nn.Module):
         return torch.exp(self.variance * 10.0).clamp(1e-6, 1e6)
 
     def kinematic_features(self, cables_normalized: torch.Tensor) -> torch.Tensor:
-        """(B, C) normalised cable lengths -> F_k: (B, K)."""
-        return self.kinematic_encoder(cables_normalized)
+        """(B, C) normalised cable lengths -> F_k: (B, K); with the deformation field, (B, K + C): F_k
+        followed by the normalised lengths, which the warp reads."""
+        f_k = self.kinematic_encoder(cables_normalized)
+        if self.deformation is not None:
+            f_k = torch.cat([f_k, cables_normalized], dim=-1)
+        return f_k
 
     def sdf_and_features(self, x: torch.Tensor, f_k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """x: (N, 3) normalised points, f_k: (N, K) -> SDF (N,) in normalised units, h (N, G)."""
         if self.deformation is not None:
-            x = x + self.deformation(x, f_k)
+            f_k, cables = f_k[:, : self.cfg.kinematic_features], f_k[:, self.cfg.kinematic_features :]
+            x = x + self.deformation(x, cables)
         f_g = self.hash_grid((x + 1.0) * 0.5)
         out = self.sdf_decoder(self._decoder_input(x, f_g, f_k))
         return out[:, 0], out[:, 1:]

@@ -87,7 +87,9 @@ class TrainImages:
             raise ValueError(f"{dataset.root}: training needs one image size, found {sorted(sizes)}")
         distorted = [f.image_path for f in frames if getattr(f.camera, "has_distortion", False)]
         if distorted:
-            raise ValueError(f"{distorted[0]}: camera has lens distortion (k1..p2); undistort first")
+            raise ValueError(
+                f"{distorted[0]}: camera has lens distortion (k1, k2, k3, p1, p2); undistort first"
+            )
         missing = [f.image_path for f in frames if f.mask_path is None]
         if missing:
             raise ValueError(f"{missing[0]}: frame has no mask_path; SoftNeRF trains from masks")

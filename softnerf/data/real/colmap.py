@@ -13,16 +13,9 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
-from softnerf.data.cameras import Camera
+from softnerf.data.cameras import Camera, CameraError, colmap_intrinsics
 from softnerf.data.optional import optional_import
-from softnerf.data.real.poses import (
-    SUPPORTED_MODELS,
-    PoseResult,
-    SfMError,
-    c2w_from_cam_from_world,
-    intrinsics_from_colmap,
-    make_camera,
-)
+from softnerf.data.real.poses import SUPPORTED_MODELS, PoseResult, SfMError, c2w_from_cam_from_world
 from softnerf.data.real.segment import dilate
 
 
@@ -30,24 +23,33 @@ def _pycolmap() -> Any:
     return optional_import("pycolmap", "camera poses")
 
 
-def poses_from_reconstruction(rec: Any) -> PoseResult:
-    """Cameras and points of a pycolmap.Reconstruction."""
+def poses_from_reconstruction(rec: Any, source: str = "COLMAP model") -> PoseResult:
+    """Cameras and points of a pycolmap.Reconstruction; `source` names it in errors.
+
+    Camera models are read by `colmap_intrinsics` (SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV,
+    FULL_OPENCV without its rational k4..k6); any other model or parameter stops with an SfMError naming
+    the camera, the image and what cannot be modelled.
+    """
     cameras: dict[str, Camera] = {}
     for image in rec.images.values():
         if not image.has_pose:
             continue
         cam = image.camera
-        intr = intrinsics_from_colmap(cam.model.name, cam.params, cam.width, cam.height)
+        try:
+            intr = colmap_intrinsics(cam.model.name, cam.params)
+        except CameraError as exc:
+            raise SfMError(f"{source}: camera {cam.camera_id} (image {image.name}): {exc}") from None
         c2w = c2w_from_cam_from_world(image.cam_from_world().matrix())
-        cameras[image.name] = make_camera(c2w, intr, cam.width, cam.height)
+        cameras[image.name] = Camera(c2w=c2w, width=cam.width, height=cam.height, **intr)
     points = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
+    colors = np.array([p.color for p in rec.points3D.values()], dtype=np.uint8).reshape(-1, 3)
     info = {
         "registered_images": len(cameras),
         "points3D": int(len(points)),
         "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()),
         "camera_models": sorted({c.model.name for c in rec.cameras.values()}),
     }
-    return PoseResult(cameras, points, info)
+    return PoseResult(cameras, points, info, colors=colors)
 
 
 def read_colmap_model(path: str | os.PathLike[str]) -> PoseResult:
@@ -64,7 +66,8 @@ def read_colmap_model(path: str | os.PathLike[str]) -> PoseResult:
                 rec = pycolmap.Reconstruction(str(folder))
             except Exception as exc:  # pycolmap raises its own error types
                 raise SfMError(f"{folder}: cannot read the COLMAP model ({exc})") from None
-            result = poses_from_reconstruction(rec)
+            cameras_file = folder / ("cameras.bin" if (folder / "cameras.bin").is_file() else "cameras.txt")
+            result = poses_from_reconstruction(rec, source=str(cameras_file))
             result.model_dir = folder
             result.info["source"] = f"COLMAP model {folder}"
             return result
@@ -237,7 +240,7 @@ def _run_sfm(
         )
     best_id = max(recs, key=lambda k: recs[k].num_reg_images())
     rec = recs[best_id]
-    result = poses_from_reconstruction(rec)
+    result = poses_from_reconstruction(rec, source=f"structure from motion ({sparse})")
     model_dir = sparse / "model"
     model_dir.mkdir(exist_ok=True)
     rec.write(str(model_dir))

@@ -6,6 +6,22 @@ or an existing COLMAP model, or a nerfstudio transforms.json); check that enough
 undistort onto pinhole cameras; normalise the world (up, centre, scale from the masks' visual hull);
 write the dataset through `DatasetWriter` (a temporary folder renamed into place: nothing half-written).
 
+For nerfstudio (nerfstudio 1.1.5, `Nerfstudio._generate_dataparser_outputs` in
+nerfstudio/data/dataparsers/nerfstudio_dataparser.py) transforms.json also gets, as ns-process-data writes
+them for COLMAP data:
+
+- `applied_transform`: 3x4, the similarity this import applied to the pose source's world (COLMAP's, or the
+  given transforms.json's): x_dataset = applied_transform @ [x_source, 1] (`Normalization.matrix`).
+  nerfstudio applies it to nothing; it folds it into `dataparser_transform`, with which
+  `transform_poses_to_original_space` (and `ns-export ... --save-world-frame`) maps positions back to
+  the source's world. Our scale is inside the matrix, not in `applied_scale`: nerfstudio multiplies its
+  `dataparser_scale` by `applied_scale` after scaling the poses, and that product then scales the point
+  cloud (`_load_3D_points`) and depth maps a second time.
+- `ply_file_path`: `sparse_pc.ply`, COLMAP's sparse points (SfM or the given COLMAP model; a
+  transforms.json source has none, and then no file) with their colours, in the dataset's frame
+  (nerfstudio, with `load_3D_points`, as splatfacto sets it, transforms them like the poses). They are
+  mostly background: the robot is masked out of feature extraction.
+
 cables.csv: a header `name,<cable name>,...[,split]`, then one row per actuation: the video's file name
 (with or without its extension) or the photo folder's name, its cable lengths in metres, and optionally
 its split (train / test). Example::
@@ -30,7 +46,14 @@ from typing import Any
 import numpy as np
 
 from softnerf.data.cameras import Camera
-from softnerf.data.dataset import DatasetWriter, check_target, view_name, write_compact_json, write_png
+from softnerf.data.dataset import (
+    DatasetWriter,
+    check_target,
+    view_name,
+    write_compact_json,
+    write_png,
+    write_point_cloud,
+)
 from softnerf.data.real.colmap import SfMOptions, read_colmap_model, run_sfm
 from softnerf.data.real.nerfstudio import read_nerfstudio_transforms
 from softnerf.data.real.normalize import Normalization, normalize_world
@@ -47,6 +70,8 @@ from softnerf.data.real.video import (
     read_photo,
     sharpness,
 )
+
+SPARSE_POINTS_FILE = "sparse_pc.ply"  # ns-process-data's name for COLMAP's points
 
 
 class CaptureError(ValueError):
@@ -400,7 +425,7 @@ def import_capture(
                         f"{frame.rgb.shape[1]}x{frame.rgb.shape[0]} (resized frames need a matching model)"
                     )
                 if cam.has_distortion:
-                    distortion[key] = [cam.k1, cam.k2, cam.p1, cam.p2]
+                    distortion[key] = [cam.k1, cam.k2, cam.p1, cam.p2, cam.k3]  # OpenCV's distCoeffs order
                 rgb, m, pinhole = undistort(frame.rgb, mask, cam)
                 views.setdefault(act.config, []).append((k, rgb, m, pinhole))
         norm = normalize_world(
@@ -416,7 +441,10 @@ def import_capture(
         meta = {
             "source": "real capture",
             "import": _import_record(table, options, poses, norm, distortion, flat, videos),
+            "applied_transform": norm.matrix()[:3].tolist(),
         }
+        if len(poses.points):
+            meta["ply_file_path"] = SPARSE_POINTS_FILE
         writer = DatasetWriter(
             out,
             cable_names=table.cable_names,
@@ -455,6 +483,9 @@ def import_capture(
                     writer.add_config(act.config, files=[act.frames[k].source.name for k, *_ in kept])
                 sheet_rows.append((act.name, [(rgb, m) for _, rgb, m, _ in kept]))
             write_png(writer.path("masks_preview.png"), mask_contact_sheet(sheet_rows))
+            if len(poses.points):
+                points = norm.apply_points(poses.points)
+                write_point_cloud(writer.path(SPARSE_POINTS_FILE), points, poses.colors)
             if poses.model_dir is not None:
                 shutil.copytree(poses.model_dir, writer.path("colmap"))
                 write_compact_json(writer.path("colmap/frames.json"), _frames_index(acts, views, n_views))
@@ -538,7 +569,8 @@ def _import_record(
     }
     if distortion:
         first = next(iter(distortion.values()))
-        record["distortion_k1_k2_p1_p2"] = first
+        # earlier imports wrote `distortion_k1_k2_p1_p2` (no k3); nothing in softnerf reads either key
+        record["distortion_k1_k2_p1_p2_k3"] = first
     return record
 
 

@@ -6,15 +6,17 @@ import os
 from pathlib import Path
 
 from softnerf.data.cameras import Camera
-from softnerf.data.dataset import INTRINSIC_KEYS, read_json
+from softnerf.data.dataset import INTRINSIC_KEYS, camera_error_at, read_json
 from softnerf.data.real.poses import PoseResult, SfMError
 
 
 def read_nerfstudio_transforms(path: str | os.PathLike[str]) -> tuple[PoseResult, dict[str, Path]]:
     """A nerfstudio transforms.json: cameras keyed by each frame's `file_path`, and the image files.
 
-    Intrinsics at the top level or per frame (fl_x, fl_y, cx, cy, w, h, k1, k2, p1, p2); poses are
-    camera-to-world with OpenGL axes, nerfstudio's convention (any world frame: it is normalised later).
+    Intrinsics at the top level or per frame, both read by `Camera.from_dict` (camera_model, fl_x, fl_y,
+    cx, cy, w, h, k1, k2, k3, p1, p2 or distortion_params; a lens it cannot model, e.g. a non-zero k4, is
+    refused naming the file and the field); poses are camera-to-world with OpenGL axes, nerfstudio's
+    convention (any world frame: it is normalised later).
     """
     path = Path(path)
     if not path.is_file():
@@ -32,7 +34,7 @@ def read_nerfstudio_transforms(path: str | os.PathLike[str]) -> tuple[PoseResult
         try:
             cam = Camera.from_dict(rec, defaults)
         except ValueError as exc:
-            raise SfMError(f"{path}: frames[{i}].{exc}") from None
+            raise SfMError(camera_error_at(exc, path, f"{path}: frames[{i}]")) from None
         name = str(rec["file_path"])
         cameras[name] = cam
         files[name] = (path.parent / name).resolve()

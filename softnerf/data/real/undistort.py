@@ -19,9 +19,10 @@ def undistort(
                      width=camera.width, height=camera.height)  # fmt: skip
     if not camera.has_distortion:
         return rgb, mask, pinhole
-    # OpenCV pixel coordinates put the top-left pixel's centre at (0, 0), ours at (0.5, 0.5).
+    # OpenCV pixel coordinates put the top-left pixel's centre at (0, 0), ours at (0.5, 0.5); its distCoeffs
+    # are (k1, k2, p1, p2, k3), the model of `Camera`.
     k = np.array([[camera.fx, 0, camera.cx - 0.5], [0, camera.fy, camera.cy - 0.5], [0, 0, 1]])
-    dist = np.array([camera.k1, camera.k2, camera.p1, camera.p2])
+    dist = np.array([camera.k1, camera.k2, camera.p1, camera.p2, camera.k3])
     map_x, map_y = cv2.initUndistortRectifyMap(k, dist, None, k, (camera.width, camera.height), cv2.CV_32FC1)
     out_rgb = cv2.remap(rgb, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     out_mask = None
