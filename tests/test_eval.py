@@ -658,8 +658,8 @@ def test_commands_evaluate_and_mesh(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="no surface"):
         commands.mesh(run, (0.04, -1.0), tmp_path / "n.ply", resolution=32)
     assert not (tmp_path / "n.ply").exists()
-    with pytest.raises(ValueError, match=".ply"):
-        commands.mesh(run, (0.04, 0.0), tmp_path / "m.obj")
+    with pytest.raises(ValueError, match=r"--out: cannot write a \.txt file.*\.ply"):
+        commands.mesh(run, (0.04, 0.0), tmp_path / "m.txt")
     with pytest.raises(FileNotFoundError, match="run"):
         commands.mesh(tmp_path / "missing", (0.04, 0.0), out)
 

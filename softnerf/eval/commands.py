@@ -9,12 +9,15 @@ one tidies what a killed one left, saying so.
 from __future__ import annotations
 
 import errno
+import functools
 import logging
 import shutil
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
+import trimesh
+import trimesh.exchange.export
 from PIL import Image
 
 from softnerf.data import Dataset, load_dataset
@@ -84,25 +87,84 @@ def evaluate(
     print(f"wrote {target / 'metrics.json'} and the predicted meshes under {target / 'meshes'}")
 
 
+# trimesh exporters that write no mesh file of their own: in-memory dicts, ASCII STL (a variant of .stl,
+# no suffix of its own) and point clouds
+_NOT_MESH_FILES = frozenset({"dict", "dict64", "stl_ascii", "xyz"})
+# the formats whose trimesh writer keeps per-vertex colours (OFF and STL keep none)
+COLOR_FORMATS = ("glb", "gltf", "obj", "ply")
+
+
+def _encode_mesh(surface: trimesh.Trimesh, fmt: str) -> bytes:
+    """The whole file of `surface` in format `fmt`, in memory (glTF with its buffers embedded, so that
+    it is one file and nothing is written beside it)."""
+    data = surface.export(file_type=fmt, **({"embed_buffers": True} if fmt == "gltf" else {}))
+    if isinstance(data, dict):
+        if len(data) != 1:
+            raise ValueError(f"--out: trimesh's {fmt} writer gives {len(data)} files, not one")
+        data = next(iter(data.values()))
+    return data.encode("utf-8") if isinstance(data, str) else bytes(data)
+
+
+@functools.cache
+def mesh_formats() -> tuple[str, ...]:
+    """The --out suffixes `softnerf mesh` writes: the mesh exporters of the installed trimesh that work
+    here (e.g. 3mf needs lxml and dae pycollada: each is tried once on a tetrahedron)."""
+    exporters = getattr(trimesh.exchange.export, "_mesh_exporters", None)
+    names = set(exporters) if exporters else {"glb", "gltf", "obj", "off", "ply", "stl"}
+    probe = trimesh.Trimesh(
+        vertices=[[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]],
+        faces=[[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]],
+        process=False,
+    )
+    found = []
+    for fmt in sorted(names - _NOT_MESH_FILES):
+        try:
+            _encode_mesh(probe, fmt)
+        except Exception:  # a writer whose optional dependency is missing
+            continue
+        found.append(fmt)
+    return tuple(found)
+
+
 def mesh(
-    run: Path, cables: tuple[float, ...], out: Path, resolution: int = 256, device: str = "auto"
+    run: Path,
+    cables: tuple[float, ...],
+    out: Path,
+    resolution: int = 256,
+    colors: bool = False,
+    device: str = "auto",
 ) -> None:
-    """Export the model's predicted surface for given cable lengths as a .ply mesh (metres).
+    """Export the model's predicted surface for given cable lengths as a mesh file (metres), in the
+    format of the --out suffix: any mesh format the installed trimesh writes (glb, gltf, obj, off, ply,
+    stl; 3mf / dae where lxml / pycollada are installed).
 
     Args:
         run: the trained model's run folder.
         cables: cable lengths in metres, one per cable.
-        out: the .ply file to write.
+        out: the file to write; its suffix is the format (e.g. shape.ply, shape.glb, shape.obj).
         resolution: grid points per axis of the marching-cubes grid.
+        colors: vertex colours from the model's colour decoder, each seen head-on (the view direction
+            along the negative vertex normal); glb, gltf, obj and ply keep them. SoftNeRF only: TRBST
+            has no colour decoder.
         device: "auto", "cpu" or "cuda".
     """
 
     _check_run(run)
     out = Path(out)
     if out.is_dir():
-        raise IsADirectoryError(errno.EISDIR, "--out is a folder; give a .ply file name", str(out))
-    if out.suffix.lower() != ".ply":
-        raise ValueError(f"--out: expected a .ply file name, got {out}")
+        raise IsADirectoryError(errno.EISDIR, "--out is a folder; give a mesh file name", str(out))
+    fmt = out.suffix.lower().lstrip(".")
+    formats = mesh_formats()
+    if fmt not in formats:
+        raise ValueError(
+            f"--out: cannot write a {out.suffix or 'suffix-less'} file ({out}); the suffix is the format, "
+            f"one of {', '.join('.' + f for f in formats)}"
+        )
+    if colors and fmt not in COLOR_FORMATS:
+        raise ValueError(
+            f"--colors: a .{fmt} file keeps no vertex colours; give --out one of "
+            f"{', '.join('.' + f for f in COLOR_FORMATS if f in formats)}, or leave out --colors"
+        )
     if not cables:
         raise ValueError("--cables: give one length per cable (metres)")
     if resolution < 2:
@@ -113,15 +175,25 @@ def mesh(
     n_cables = getattr(model, "num_cables", len(lengths))
     if lengths.shape != (n_cables,) or not np.all(np.isfinite(lengths)):
         raise ValueError(f"--cables: the model has {n_cables} cables, got {list(cables)}")
+    if colors and not model.has_colors:  # before meshing
+        raise ValueError(
+            f"--colors: the {model.method} model has no colour decoder (it renders a silhouette only); "
+            "leave out --colors"
+        )
     if hasattr(model, "cable_length_range"):
         warn_if_extrapolating(model, lengths)
-    surface = model.mesh(lengths, resolution=resolution)
+    # (colors passed only when asked: a stand-in model with mesh(lengths, resolution) still works)
+    surface = model.mesh(lengths, resolution=resolution, **({"colors": True} if colors else {}))
     if surface is None or len(surface.faces) == 0:
         raise ValueError(
             f"--cables {list(cables)}: the model predicts no surface in its bounds; nothing written"
         )
-    atomic_write(out, lambda p: surface.export(p, file_type="ply"))
-    print(f"wrote {out} ({len(surface.vertices)} vertices, {len(surface.faces)} faces)")
+    data = _encode_mesh(surface, fmt)  # whole in memory first: a failed writer leaves no file
+    atomic_write(out, lambda p: p.write_bytes(data))
+    print(
+        f"wrote {out} ({len(surface.vertices)} vertices, {len(surface.faces)} faces"
+        f"{', vertex colours' if colors else ''})"
+    )
 
 
 def warn_if_extrapolating(model: SelfModel, lengths: np.ndarray) -> bool:

@@ -3,6 +3,7 @@
 model = SelfModel.load("runs/trunk")
 d = model.sdf(points, cable_lengths)        # (P,) or (B, P), metres, numpy or torch as given
 mesh = model.mesh(cable_lengths)            # trimesh.Trimesh in metres
+mesh = model.mesh(cable_lengths, colors=True)  # ... with vertex colours from the colour decoder
 out = model.render(camera, cable_lengths)   # {"rgb": (H, W, 3), "mask": (H, W), "depth": (H, W)}
 """
 
@@ -26,7 +27,16 @@ FORMAT = "softnerf-model/1"
 
 
 class SelfModel:
-    """A trained SoftNeRF (or TRBST) self-model of a cable-driven robot."""
+    """A trained SoftNeRF (or TRBST) self-model of a cable-driven robot.
+
+    `mesh(cable_lengths, resolution=256, bounds=None, colors=False)`: the predicted surface as a
+    trimesh.Trimesh in metres. With `colors=True` each vertex gets an RGBA colour (uint8) from the
+    method's colour decoder, evaluated at the vertex with the view direction along the negative vertex
+    normal: the colour seen looking at the surface head-on (the decoder is view-dependent; head-on is
+    the one direction every vertex has, and the one a camera facing that part of the body sees). Only
+    a method with a colour decoder has colours (`has_colors`: SoftNeRF yes; TRBST, which renders a
+    silhouette only, no: `colors=True` raises ValueError for it).
+    """
 
     def __init__(self, net: SelfModelNet, cable_names: list[str] | None = None, meta: dict | None = None):
         self.net = net.eval()
@@ -174,24 +184,62 @@ class SelfModel:
         out = out[0] if single else out
         return out.detach().cpu().numpy() if as_numpy else out
 
-    def mesh(self, cable_lengths: Any, resolution: int = 256, bounds: np.ndarray | None = None):
+    @property
+    def has_colors(self) -> bool:
+        """Whether the method has a colour decoder (`mesh(..., colors=True)`): SoftNeRF yes, TRBST no."""
+        field = self.net.field
+        return callable(getattr(field, "color", None)) and callable(getattr(field, "sdf_and_features", None))
+
+    def mesh(
+        self,
+        cable_lengths: Any,
+        resolution: int = 256,
+        bounds: np.ndarray | None = None,
+        colors: bool = False,
+    ):
         """The predicted surface for one set of cable lengths: marching cubes on the zero level set
-        (TRBST: on its occupancy threshold), in metres. An empty mesh if the model predicts nothing."""
+        (TRBST: on its occupancy threshold), in metres. An empty mesh if the model predicts nothing.
+        `colors`: vertex colours from the colour decoder, seen head-on (see the class docstring)."""
         c, single = self._cables(cable_lengths)
         if not single and c.shape[0] != 1:
             raise ValueError("mesh: one set of cable lengths at a time")
+        if colors and not self.has_colors:
+            raise ValueError(
+                f"colors: the {self.method} model has no colour decoder (it renders a silhouette only)"
+            )
         with torch.no_grad(), flush_denormals():
             f_k = self.net.kinematic_features(c)
 
             def sdf_fn(x: torch.Tensor) -> torch.Tensor:
                 return self.net.sdf(x.to(self.device, torch.float32), f_k)[0]
 
-            return extract_mesh(
+            surface = extract_mesh(
                 sdf_fn,
                 self.scene_box if bounds is None else bounds,
                 resolution=resolution,
                 device=self.device,
             )
+            if colors and len(surface.vertices):
+                surface.visual.vertex_colors = self._vertex_colors(surface, f_k)
+            return surface
+
+    def _vertex_colors(self, surface: Any, f_k: torch.Tensor, chunk: int = 2**16) -> np.ndarray:
+        """(V, 4) uint8 RGBA: the colour decoder at each vertex of `surface` (metres), looking along the
+        negative vertex normal (marching cubes' normals point outward), for kinematic features f_k
+        (1, K). Call under no_grad."""
+        field = self.net.field
+        dev = self.device
+        verts = torch.from_numpy(np.array(surface.vertices, dtype=np.float32)).to(dev)
+        normals = torch.from_numpy(np.array(surface.vertex_normals, dtype=np.float32)).to(dev)
+        dirs = -torch.nn.functional.normalize(normals, dim=-1)
+        rgb = []
+        for i in range(0, verts.shape[0], chunk):
+            x = self.net.norm.points(verts[i : i + chunk])  # the field's normalised frame
+            fk = f_k.expand(x.shape[0], -1)
+            _, h = field.sdf_and_features(x, fk)
+            rgb.append(field.color(x, dirs[i : i + chunk], h))
+        rgb8 = (torch.cat(rgb).clamp(0.0, 1.0) * 255.0).round().to(torch.uint8).cpu().numpy()
+        return np.concatenate([rgb8, np.full((len(rgb8), 1), 255, dtype=np.uint8)], axis=1)
 
     @property
     def calibrates_surface(self) -> bool:

@@ -25,7 +25,7 @@ class TrainCommand:
     data: Path
     """dataset folder (transforms.json, images/, masks/)."""
     out: Path
-    """run folder: config.json, log.csv, checkpoints/last.pt, model.pt, summary.json."""
+    """run folder: config.json, log.csv, checkpoints/last.pt, model.pt, summary.json (and tensorboard/)."""
     config_file: Annotated[Path | None, tyro.conf.arg(name="config")] = None
     """start from this saved config (e.g. RUN/config.json) instead of the preset; options still apply."""
     config: Annotated[Config, tyro.conf.arg(name="")] = dataclasses.field(default_factory=Config)
@@ -38,6 +38,9 @@ class TrainCommand:
     """continue the run in --out from its last checkpoint (the same config required)."""
     progress: bool = True
     """show a progress bar."""
+    tensorboard: bool = False
+    """also write log.csv's rows as TensorBoard scalars to OUT/tensorboard/ (needs the tensorboard
+    package: pip install tensorboard)."""
 
 
 def base_config(args: list[str]) -> tuple[Config, Path | None]:
@@ -60,7 +63,15 @@ def parse(args: list[str], prog: str = "softnerf train") -> TrainCommand:
 def train(args: list[str], prog: str = "softnerf train") -> None:
     cmd = parse(args, prog)
     cfg = cmd.config if cmd.iters is None else scale_schedule(cmd.config, cmd.iters)
-    model = train_run(cmd.data, cmd.out, cfg, device=cmd.device, resume=cmd.resume, progress=cmd.progress)
+    model = train_run(
+        cmd.data,
+        cmd.out,
+        cfg,
+        device=cmd.device,
+        resume=cmd.resume,
+        progress=cmd.progress,
+        tensorboard=cmd.tensorboard,
+    )
     err = model.meta.get("train_error", {})
     print(
         f"trained {model.method} for {model.meta.get('iterations')} iterations in "

@@ -46,6 +46,7 @@ from softnerf.model.methods import RayOptions
 from softnerf.model.selfmodel import SelfModel
 from softnerf.render.rays import pixel_rays
 from softnerf.train.samplers import ErrorGuidedPixelSampler, SilhouetteBoxSampler, UniformPixelSampler
+from softnerf.train.tensorboard_log import TensorBoardLog, summary_writer_class
 from softnerf.utils import (
     atomic_write,
     atomic_write_text,
@@ -518,12 +519,16 @@ def train_run(
     device: str = "auto",
     resume: bool = False,
     progress: bool = True,
+    tensorboard: bool = False,
 ) -> SelfModel:
     """Train into a run folder: RUN/config.json, RUN/dataset.json, RUN/log.csv, RUN/checkpoints/last.pt
     (and prev.pt), RUN/model.pt, RUN/summary.json. Refuses to overwrite a run; `resume` continues its
     last checkpoint (the same config and dataset required). Holds RUN/.lock throughout: a second
-    training into the same folder is refused, naming the holder's PID."""
+    training into the same folder is refused, naming the holder's PID. `tensorboard`: log.csv's rows
+    also as TensorBoard scalars in RUN/tensorboard/ (needs the tensorboard package)."""
     out = Path(out)
+    if tensorboard:
+        summary_writer_class()  # a missing package is an error now, before any work
     ckpt = out / "checkpoints" / "last.pt"
     cfg_path = out / "config.json"
     if out.exists() and not out.is_dir():
@@ -552,7 +557,14 @@ def train_run(
                 out / "dataset.json",
                 json.dumps({"data": str(Path(data).resolve()), "transforms_sha256": fingerprint}, indent=2),
             )
-        trainer.train()
+        board = TensorBoardLog(out, LOG_FIELDS, start=trainer.iteration) if tensorboard else None
+        if board is not None:
+            trainer.callbacks.append(board)
+        try:
+            trainer.train()
+        finally:
+            if board is not None:
+                board.close()
         return finish_run(trainer, dataset)
 
 
