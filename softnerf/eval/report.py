@@ -18,6 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 
+SOURCE_ROOT = Path(__file__).resolve().parents[2]  # the checkout this package runs from
+
 
 def format_value(value: float | None, decimals: int = 3) -> str:
     """A metric as a report prints it: fixed decimals; None / NaN "–" (not measured); inf "inf"."""
@@ -46,8 +48,16 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def git_version(root: Path) -> str | None:
-    """`<commit>` (+ " with local changes") of the source tree at `root`, or None outside a git checkout."""
+DIRTY_SUFFIX = "+dirty"
+
+
+def git_state(root: Path) -> dict[str, Any] | None:
+    """The commit checked out at `root` and whether the tree differs from it, or None outside a checkout.
+
+    Returns {"commit": short hash, "dirty": bool, "changes": `git status --porcelain` lines (at most
+    20; modified, staged, deleted and untracked files, those of .gitignore excepted), "version":
+    "<commit>" or "<commit>+dirty"}. An untracked file counts: it can be imported. When `git status`
+    itself fails, the tree is taken as dirty (nothing says it is not)."""
     try:
         commit = subprocess.run(
             ["git", "-C", str(root), "rev-parse", "--short", "HEAD"],
@@ -58,19 +68,37 @@ def git_version(root: Path) -> str | None:
         if commit.returncode != 0:
             return None
         status = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=normal"],
             capture_output=True,
             text=True,
             timeout=10,
         )
     except (OSError, subprocess.SubprocessError):
         return None
-    dirty = " with local changes" if status.returncode == 0 and status.stdout.strip() else ""
-    return commit.stdout.strip() + dirty
+    head = commit.stdout.strip()
+    if status.returncode != 0:
+        changes = [f"git status failed: {status.stderr.strip() or status.returncode}"]
+    else:
+        changes = [line for line in status.stdout.splitlines() if line.strip()]
+    dirty = bool(changes)
+    return {
+        "commit": head,
+        "dirty": dirty,
+        "changes": changes[:20],
+        "version": head + (DIRTY_SUFFIX if dirty else ""),
+    }
+
+
+def git_version(root: Path) -> str | None:
+    """`<commit>`, or `<commit>+dirty` when the tree at `root` has uncommitted changes or untracked
+    files (`git_state`); None outside a git checkout."""
+    state = git_state(root)
+    return None if state is None else state["version"]
 
 
 def machine_info(device: str = "cpu") -> dict[str, Any]:
-    """CPU model and cores, torch threads, library versions, GPU, OS, this code's version, load."""
+    """CPU model and cores, torch threads, library versions, GPU, OS, load, and this code's version:
+    "code_version" (`git_version`) and "code" (`git_state`, None outside a checkout)."""
     info: dict[str, Any] = {
         "cpu": _cpu_model(),
         "cores": os.cpu_count(),
@@ -81,8 +109,10 @@ def machine_info(device: str = "cpu") -> dict[str, Any]:
         "platform": platform.platform(),
         "device": str(device),
         "gpu": None,
-        "code_version": git_version(Path(__file__).resolve().parents[2]),
     }
+    code = git_state(SOURCE_ROOT)
+    info["code_version"] = None if code is None else code["version"]
+    info["code"] = code
     if str(device).startswith("cuda") and torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name(torch.device(device))
     try:
@@ -110,4 +140,13 @@ def command_line() -> str:
     return " ".join([head, shlex.join(argv[1:])]).strip()
 
 
-__all__ = ["command_line", "format_value", "git_version", "machine_info", "markdown_table"]
+__all__ = [
+    "DIRTY_SUFFIX",
+    "SOURCE_ROOT",
+    "command_line",
+    "format_value",
+    "git_state",
+    "git_version",
+    "machine_info",
+    "markdown_table",
+]

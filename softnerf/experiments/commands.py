@@ -17,7 +17,8 @@ from softnerf.experiments.table2_report import print_summary
 class BenchCommand:
     """Reproduction benchmarks. `reproduce`: Table II and Fig. 4: trains TRBST, SoftNeRF without
     error-guided sampling and SoftNeRF on one dataset with one budget, evaluates them on its test
-    split and writes OUT/report.md (tables, figures, command, machine, times).
+    split and writes OUT/report.md (tables, figures, command, commit, machine, times); `--seeds N` trains
+    every row with N seeds and reports mean ± std and the significance of each difference.
 
     `--budget` (tiny: seconds, for tests; fast: about 30 min on a 2-core CPU; paper: the paper's 100k
     iterations, for a GPU) sets the defaults of every budget option below, e.g.
@@ -33,7 +34,14 @@ class BenchCommand:
     methods: tuple[RowName, ...] = METHODS
     """the rows of Table II to run."""
     seed: int = 0
-    """seed of every row's initialisation and data order."""
+    """the first seed (train.seed: every row's initialisation and ray sampling)."""
+    seeds: int = 1
+    """how many seeds every row trains with (seed, seed + 1, ..): the table is the mean ± sample std over
+    them, with Welch's t-test of SoftNeRF against each other row; with 2 or more the runs are
+    OUT/runs/<row>/seed<k> (one seed: OUT/runs/<row>)."""
+    require_clean: bool = False
+    """refuse to start when the source tree has uncommitted changes (the report names the commit
+    either way, and says so when the tree was not committed)."""
     device: str = "auto"
     """auto (CUDA when available), cpu or cuda."""
     resume: bool = False
@@ -61,8 +69,10 @@ def bench(args: list[str], prog: str = "softnerf bench") -> None:
         methods=cmd.methods,
         device=cmd.device,
         seed=cmd.seed,
+        seeds=cmd.seeds,
         resume=cmd.resume,
         progress=cmd.progress,
+        require_clean=cmd.require_clean,
     )
     print_summary(results)
     print(f"wrote {Path(cmd.out) / 'report.md'} ({results['total_seconds']:.0f} s)")

@@ -1,10 +1,15 @@
 """The Table II / Fig. 4 reproduction: the rows of Table II trained on one dataset with one budget.
 
     from softnerf.experiments.reproduce import reproduce
-    results = reproduce("data/default", "runs/table2", budget="fast")
+    results = reproduce("data/default", "runs/table2", budget="fast", seeds=3)
 
 Every row (`ROWS`: a named change of the budget's config) trains for the same iterations from the same
-preset and seed. A trainer callback (`CurveRecorder`) measures the 3D metrics on a few test
+preset, once per seed: seeds `seed`, `seed` + 1, .., `seed` + `seeds` - 1 (`cfg.train.seed`, which seeds
+the model's initialisation, torch's global generator and the trainer's ray-sampling generator). The runs
+are made seed by seed (every row with the first seed, then every row with the next), so an interrupted
+reproduction resumed with `resume` has whole seeds done. The table is the mean ± sample std over the
+seeds; SoftNeRF is compared with every other row by Welch's t-test per metric (`table2_report`). A
+trainer callback (`CurveRecorder`) measures the 3D metrics on a few test
 configurations every `eval_every` iterations and at iteration 0, cheaply (coarse marching cubes, fewer
 surface samples): the Fig. 4 curves, against iterations and against training wall-clock without the
 callback's own time. It only reads the model and draws no random numbers, so the training is the same
@@ -12,13 +17,27 @@ with or without it. After training, `evaluate` measures the whole test split (Ta
 
 Output folder::
 
-    OUT/report.md                 Table II side by side, Fig. 4, shapes, command, machine, times
-    OUT/results.json              everything report.md is made of
-    OUT/curves.csv, curves.json   the Fig. 4 data
-    OUT/fig4_convergence.png      Fig. 4
-    OUT/shapes_<row>.png          predicted vs ground truth for two test configurations
-    OUT/runs/<row>/               a training run folder (config.json, log.csv, model.pt, ...)
-                                  + reproduce.json (times, curve, metrics) + eval_test/metrics.json
+    OUT/report.md                 Table II (mean ± std over the seeds, the per-seed values, the tests),
+                                  Fig. 4, shapes, command, commit, machine, times
+    OUT/results.json              everything report.md is made of (format softnerf-reproduce/2, below)
+    OUT/curves.csv                the Fig. 4 data: one line per row, seed and evaluation point
+    OUT/curves.json               {row: [mean points]}: the Fig. 4 curves (see `mean_curve`)
+    OUT/fig4_convergence.png      Fig. 4: the mean over the seeds with a min-max band
+    OUT/shapes_<row>.png          predicted vs ground truth for two test configurations (first seed)
+    OUT/runs/<row>/               with one seed (the default): the training run folder (config.json,
+                                  log.csv, model.pt, ...) + reproduce.json (times, curve, metrics)
+                                  + eval_test/metrics.json; the layout of softnerf-reproduce/1
+    OUT/runs/<row>/seed<k>/       with `seeds` >= 2: the same, one folder per seed k
+
+results.json: {"format", "command", "machine" (with "code": the commit and whether the tree had
+uncommitted changes), "dataset", "budget" (with "seeds": the list), "methods": {row: {"method", "label",
+"seeds": [k, ..], "runs": {"k": the run's record (reproduce.json, + "seed", "run", "metrics_file",
+"table")}, "table": {key: [value per seed]}, "summary": {key: {"n", "mean", "std", "min", "max",
+"inf"}}, "curve": the mean curve}}, "significance": {"<row a> vs <row b>": {key: {"verdict", "reason",
+"difference", "t", "df", "p"}}}, "figures", ...}. The table keys are `table2_report.TABLE_KEYS`; a null
+per-seed value of a 3D metric is inf (an empty mesh), of a mask metric "not measured" (metrics.json's
+convention). A folder written as softnerf-reproduce/1 (one seed, before --seeds) is read by
+`report_from_folder` as one seed.
 """
 
 from __future__ import annotations
@@ -56,17 +75,29 @@ from softnerf.eval.metrics import (
     point_metrics,
     sample_surface,
 )
-from softnerf.eval.plots import figure_camera, plot_convergence, plot_shapes
-from softnerf.eval.report import command_line, machine_info
-from softnerf.experiments.table2_report import ROW_COLORS, label, write_report
+from softnerf.eval.plots import figure_camera, plot_shapes
+from softnerf.eval.report import SOURCE_ROOT, command_line, git_state, machine_info
+from softnerf.experiments.table2_report import (
+    ROW_COLORS,
+    TABLE_KEYS,
+    label,
+    pair_comparisons,
+    plot_fig4,
+    reference_row,
+    row_values,
+    seed_stats,
+    table_values,
+    write_report,
+)
 from softnerf.render.mesh import padded_bounds
 from softnerf.train.trainer import Trainer, finish_run
 from softnerf.utils import atomic_write_text, json_ready, pick_evenly, resolve_device, write_json
 
 log = logging.getLogger(__name__)
 
-FORMAT = "softnerf-reproduce/1"
-CURVE_FIELDS = ["method", "iter", "seconds", "step_seconds", *MESH_KEYS, "failed"]
+FORMAT = "softnerf-reproduce/2"
+FORMAT_V1 = "softnerf-reproduce/1"  # one seed, results["methods"][row] the run's record
+CURVE_FIELDS = ["method", "seed", "iter", "seconds", "step_seconds", *MESH_KEYS, "failed"]
 # the cheaper surface calibration of every Fig. 4 point (a method that calibrates its level)
 CURVE_CONFIGS = 2
 CURVE_POINTS = 10_000
@@ -456,19 +487,153 @@ def _reusable(run: Path, method: str, cfg: Config, data: Path) -> dict[str, Any]
     return record
 
 
+# ---------------------------------------------------------------- several seeds
+def seed_list(seed: int = 0, seeds: int = 1) -> list[int]:
+    """The seeds of a reproduction: seed, seed + 1, .., seed + seeds - 1."""
+    if not (isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0):
+        raise ValueError(f"seed: expected an integer >= 0, got {seed!r}")
+    if not (isinstance(seeds, int) and not isinstance(seeds, bool) and seeds >= 1):
+        raise ValueError(f"seeds: expected an integer >= 1, got {seeds!r}")
+    return list(range(seed, seed + seeds))
+
+
+def run_folder(method: str, seed: int, n_seeds: int) -> Path:
+    """A run's folder relative to OUT: runs/<row> with one seed, runs/<row>/seed<k> with several."""
+    return Path("runs") / method if n_seeds == 1 else Path("runs") / method / f"seed{seed}"
+
+
+def _check_layout(out: Path, methods: Sequence[str], n_seeds: int) -> None:
+    """Refuse to resume into a folder whose runs were laid out for another number of seeds."""
+    for method in methods:
+        folder = out / "runs" / method
+        if n_seeds == 1 and folder.is_dir() and any(folder.glob("seed*")):
+            raise ValueError(
+                f"{folder}: seeds: this folder holds runs of --seeds 2 or more (seed<k>/); "
+                "resume with --seeds 2 or more, or use another --out"
+            )
+        if n_seeds > 1 and (folder / "config.json").is_file():
+            raise ValueError(
+                f"{folder}: seeds: this folder holds a run of --seeds 1; "
+                "resume with --seeds 1 or use another --out"
+            )
+
+
+def mean_curve(curves: Sequence[Sequence[dict[str, Any]]]) -> list[dict[str, Any]]:
+    """The mean of several seeds' Fig. 4 curves, point by point (the same iterations required).
+
+    One curve is returned as it is. Otherwise each point holds "iter", "n" (seeds), the mean "seconds"
+    and "step_seconds", "failed" (empty curve-configuration meshes, summed over the seeds) and, for each
+    metric of `MESH_KEYS`, the mean over the seeds (None where any seed's value is None: an empty mesh
+    everywhere), "<key>_min" and "<key>_max" (over the seeds that have a value) and "<key>_std" (sample
+    std, None below two values or where any is missing).
+    """
+    curves = [list(c) for c in curves]
+    if not curves:
+        return []
+    if len(curves) == 1:
+        return [dict(p) for p in curves[0]]
+    iters = [[int(p["iter"]) for p in c] for c in curves]
+    if any(i != iters[0] for i in iters):
+        raise ValueError(f"curve: the seeds' curves were evaluated at different iterations: {iters}")
+    out = []
+    for points in zip(*curves):
+        point: dict[str, Any] = {"iter": int(points[0]["iter"]), "n": len(points)}
+        for key in ("seconds", "step_seconds"):
+            point[key] = round(float(np.mean([float(p[key]) for p in points])), 3)
+        for key in MESH_KEYS:
+            values = [p.get(key) for p in points]
+            present = [float(v) for v in values if v is not None]
+            complete = len(present) == len(values)
+            point[key] = float(np.mean(present)) if complete else None
+            point[f"{key}_min"] = min(present) if present else None
+            point[f"{key}_max"] = max(present) if present else None
+            point[f"{key}_std"] = float(np.std(present, ddof=1)) if complete else None
+        point["failed"] = int(sum(int(p.get("failed", 0)) for p in points))
+        out.append(point)
+    return out
+
+
+def row_summary(method: str, runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """results["methods"][row] from the row's per-seed records (`runs`: str(seed) -> record with
+    "table"): the seeds, the per-seed table values, their mean/std/min/max and the mean curve."""
+    seeds = [int(s) for s in runs]
+    table = {
+        k: [r["table"][k] for r in runs.values()]
+        for k in TABLE_KEYS
+        if all(k in r["table"] for r in runs.values())
+    }
+    row: dict[str, Any] = {
+        "method": method,
+        "label": label(method),
+        "seeds": seeds,
+        "runs": runs,
+        "table": table,
+    }
+    row["summary"] = json_ready({k: seed_stats(row_values(row, k)).to_dict() for k in table})
+    row["curve"] = mean_curve([r["curve"] for r in runs.values()])
+    return row
+
+
+def significance(methods: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """{"<reference row> vs <row>": {key: {"verdict", "reason", "difference", "t", "df", "p"}}} of
+    `table2_report.pair_comparisons` (strict JSON: non-finite numbers null)."""
+    results = {"methods": methods}
+    ref = reference_row(results)
+    out: dict[str, Any] = {}
+    for other in [m for m in methods if ref is not None and m != ref]:
+        out[f"{ref} vs {other}"] = json_ready(
+            {
+                c["key"]: {
+                    "verdict": c["verdict"],
+                    "reason": c["reason"],
+                    "difference": c["difference"],
+                    **(c["test"] or {"t": None, "df": None, "p": None}),
+                }  # fmt: skip
+                for c in pair_comparisons(results, ref, other)
+            }
+        )
+    return out
+
+
+def upgrade_results(results: dict[str, Any], out: Path | None = None) -> dict[str, Any]:
+    """results.json of format softnerf-reproduce/1 (one seed) as softnerf-reproduce/2: each row's record
+    becomes its one seed's run; its table values are read from the run's eval_test/metrics.json in
+    `out` when it is there (else the record's means: no tip error)."""
+    if results.get("format") == FORMAT:
+        return results
+    if results.get("format") != FORMAT_V1:
+        raise ValueError(f"format: expected {FORMAT!r} or {FORMAT_V1!r}, got {results.get('format')!r}")
+    up = copy.deepcopy(results)
+    seed = int(up.get("budget", {}).get("seed", 0))
+    up["budget"]["seeds"] = [seed]
+    methods = {}
+    for method, record in up["methods"].items():
+        metrics_file = None if out is None else Path(out) / record.get("metrics_file", "")
+        if metrics_file is not None and metrics_file.is_file():
+            record["table"] = table_values(_read_json(metrics_file))
+        else:
+            record["table"] = table_values({"mean": record.get("metrics", {})})
+            record["table"] = {k: v for k, v in record["table"].items() if not k.startswith("tip_")}
+        record["seed"] = seed
+        methods[method] = row_summary(method, {str(seed): record})
+    up["methods"] = methods
+    up["significance"] = significance(methods)
+    up["format"] = FORMAT
+    return up
+
+
 # ---------------------------------------------------------------- outputs
-def write_curves(records: dict[str, dict[str, Any]], out: Path) -> None:
-    """OUT/curves.json ({row: [points]}) and OUT/curves.csv (one line per row and point)."""
-    curves = {m: r["curve"] for m, r in records.items()}
-    write_json(out / "curves.json", curves, nonfinite="raise")
+def write_curves(methods: dict[str, dict[str, Any]], out: Path) -> None:
+    """OUT/curves.json ({row: mean curve}) and OUT/curves.csv (one line per row, seed and point)."""
+    write_json(out / "curves.json", {m: row["curve"] for m, row in methods.items()}, nonfinite="raise")
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=CURVE_FIELDS, lineterminator="\n")
     writer.writeheader()
-    for method, points in curves.items():
-        for p in points:
-            writer.writerow(
-                {"method": method, **{k: ("" if p.get(k) is None else p[k]) for k in CURVE_FIELDS[1:]}}
-            )
+    for method, row in methods.items():
+        for seed, record in row["runs"].items():
+            for p in record["curve"]:
+                cells = {k: ("" if p.get(k) is None else p[k]) for k in CURVE_FIELDS[2:]}
+                writer.writerow({"method": method, "seed": seed, **cells})
     atomic_write_text(out / "curves.csv", buf.getvalue())
 
 
@@ -540,11 +705,13 @@ def reproduce(
     methods: Sequence[str] = METHODS,
     device: str = "auto",
     seed: int = 0,
+    seeds: int = 1,
     resume: bool = False,
     progress: bool = True,
     command: str | None = None,
+    require_clean: bool = False,
 ) -> dict[str, Any]:
-    """Train the Table II rows on one dataset with one budget, evaluate them, write the report.
+    """Train the Table II rows on one dataset with one budget and seeds, evaluate them, write the report.
 
     Args:
         data: a simulated dataset folder (test split with ground-truth meshes).
@@ -553,31 +720,47 @@ def reproduce(
             `dataclasses.replace(BUDGETS["fast"], iters=90)`).
         methods: rows of Table II to run, from `ROWS`.
         device: "auto", "cpu" or "cuda".
-        seed: seed of every row's initialisation and data order.
-        resume: reuse the rows already finished in `out` (same settings required) and redo the rest.
+        seed: the first seed (`cfg.train.seed`: initialisation, global torch generator, ray sampling).
+        seeds: how many seeds every row trains with: seed, seed + 1, .., seed + seeds - 1. With one, the
+            runs are OUT/runs/<row>; with more, OUT/runs/<row>/seed<k>.
+        resume: reuse the runs already finished in `out` (same settings and `seeds` layout required)
+            and do the rest.
         progress: progress bars.
         command: the command line to record (default: this process's).
+        require_clean: refuse to start when the source tree has uncommitted changes or untracked files
+            (or is not a git checkout): the report's numbers then belong to one commit.
 
     Returns:
-        The contents of OUT/results.json: {"command", "machine", "dataset", "budget", "methods":
-        {row: record}, "figures", ...}; each record's "metrics" are its eval_test/metrics.json means.
+        The contents of OUT/results.json (see the module docstring): "methods": {row: {"seeds", "runs":
+        {seed: record}, "table", "summary", "curve"}}, "significance", "machine" (with "code"), ...; each
+        run's "table" holds its eval_test/metrics.json values.
 
     Raises:
         FileNotFoundError: no dataset at `data`.
         FileExistsError: `out` holds files and `resume` is off.
-        ValueError: bad budget, rows or dataset (no test split or no ground-truth meshes).
+        ValueError: bad budget, rows, seeds or dataset (no test split or no ground-truth meshes); a
+            resume into another seeds layout; `require_clean` and a tree with uncommitted changes.
     """
     t_start = time.perf_counter()
     started = _now()
     data, out = Path(data), Path(out)
     methods = _check_methods(methods)
-    plan = make_plan(budget, seed)
+    all_seeds = seed_list(seed, seeds)
+    plans = {s: make_plan(budget, s) for s in all_seeds}
+    plan = plans[all_seeds[0]]
+    if require_clean:
+        code = git_state(SOURCE_ROOT)
+        if code is None or code["dirty"]:
+            what = "is not a git checkout" if code is None else f"has uncommitted changes ({code['version']})"
+            raise ValueError(f"require_clean: the source tree {what}; commit first or drop --require-clean")
     if not (data / "transforms.json").is_file():
         raise FileNotFoundError(f"{data}: no dataset here (transforms.json not found)")
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"{out}: exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not resume:
         raise FileExistsError(f"{out}: output folder exists and is not empty; use --resume or another --out")
+    if resume:
+        _check_layout(out, methods, len(all_seeds))
     dataset = load_dataset(data)
     test_configs = _check_dataset(dataset, data)
     curve_configs = pick_evenly(test_configs, plan.budget.eval_configs)
@@ -588,38 +771,49 @@ def reproduce(
     threads_before = torch.get_num_threads()
     machine = machine_info(dev)  # before training: the load average is the one the run starts with
     machine["torch_threads"] = plan.budget.threads if plan.budget.threads > 0 else threads_before
-    records: dict[str, dict[str, Any]] = {}
+    runs: dict[str, dict[str, dict[str, Any]]] = {m: {} for m in methods}
     reused = []
     try:
-        for method in methods:
-            run = out / "runs" / method
-            record = _reusable(run, method, row_config(method, plan.base), data) if resume else None
-            if record is not None:
-                reused.append(method)
-                log.warning("reproduce: reusing the finished %s run in %s", method, run)
-            else:
-                if run.exists():  # an unfinished run of ours: start it again
-                    log.warning("reproduce: %s is unfinished; training %s again", run, method)
-                    shutil.rmtree(run)
-                record = train_method(method, dataset, data, run, plan, curve_configs, dev, progress)
-            record["run"] = str(Path("runs") / method)
-            record["metrics_file"] = str(Path("runs") / method / "eval_test" / "metrics.json")
-            records[method] = record
+        for s in all_seeds:  # seed by seed: an interrupted reproduction has whole seeds done
+            for method in methods:
+                rel = run_folder(method, s, len(all_seeds))
+                run = out / rel
+                cfg = row_config(method, plans[s].base)
+                record = _reusable(run, method, cfg, data) if resume else None
+                if record is not None:
+                    reused.append(record)
+                    log.warning("reproduce: reusing the finished %s run of seed %d in %s", method, s, run)
+                else:
+                    if run.exists():  # an unfinished run of ours: start it again
+                        log.warning("reproduce: %s is unfinished; training %s again", run, method)
+                        shutil.rmtree(run)
+                    record = train_method(method, dataset, data, run, plans[s], curve_configs, dev, progress)
+                record["seed"] = s
+                record["run"] = str(rel)
+                record["metrics_file"] = str(rel / "eval_test" / "metrics.json")
+                record["table"] = table_values(_read_json(run / "eval_test" / "metrics.json"))
+                runs[method][str(s)] = record
     finally:
         torch.set_num_threads(threads_before)
 
-    write_curves(records, out)
-    plot_convergence(
-        {m: r["curve"] for m, r in records.items()},
+    rows = {m: row_summary(m, runs[m]) for m in methods}
+    write_curves(rows, out)
+    n_text = f"seed {all_seeds[0]}" if len(all_seeds) == 1 else f"{len(all_seeds)} seeds"
+    plot_fig4(
+        {m: r["curve"] for m, r in rows.items()},
         out / "fig4_convergence.png",
-        labels={m: label(m) for m in records},
-        title=f"Fig. 4 on our trunk: test configurations {curve_configs}, budget {plan.budget.name}",
+        labels={m: label(m) for m in rows},
+        title=f"Fig. 4 on our trunk: test configurations {curve_configs}, budget {plan.budget.name}, "
+        + n_text,
         colors=ROW_COLORS,
     )
-    shapes = write_shape_figures(records, dataset, out, figure_configs, plan.budget.figure_width)
-    reused_time = sum(_method_seconds(records[m]) for m in reused)
+    first_seed = {m: r["runs"][str(all_seeds[0])] for m, r in rows.items()}
+    shapes = write_shape_figures(first_seed, dataset, out, figure_configs, plan.budget.figure_width)
+    reused_time = sum(_method_seconds(r) for r in reused)
     session = time.perf_counter() - t_start
-    first_start = min([started] + [records[m]["started"] for m in reused])
+    first_start = min([started] + [r["started"] for r in reused])
+    budget_info = plan.to_dict()
+    budget_info["seeds"] = all_seeds
     results = {
         "format": FORMAT,
         "command": command if command is not None else command_line(),
@@ -630,12 +824,13 @@ def reproduce(
         "resumed": bool(reused),
         "machine": machine,
         "dataset": _dataset_summary(dataset, data),
-        "budget": plan.to_dict(),
+        "budget": budget_info,
         "trbst_occupancy_threshold": plan.base.trbst.occupancy_threshold,
         "curve_configs": curve_configs,
         "curve_calibration": {"configs": CURVE_CONFIGS, "points": CURVE_POINTS},
         "figure_configs": figure_configs,
-        "methods": records,
+        "methods": rows,
+        "significance": significance(rows),
         "figures": {"convergence": "fig4_convergence.png", "shapes": shapes},
     }
     write_json(out / "results.json", results, nonfinite="raise")
@@ -644,13 +839,15 @@ def reproduce(
 
 
 def report_from_folder(out: Path | str) -> Path:
-    """Write OUT/report.md again from OUT/results.json (e.g. after a change of the report's layout)."""
+    """Write OUT/report.md again from OUT/results.json (e.g. after a change of the report's layout); a
+    softnerf-reproduce/1 folder is read as one seed (`upgrade_results`)."""
     path = Path(out) / "results.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no results.json in this folder (not a reproduction?)")
-    results = _read_json(path)
-    if results.get("format") != FORMAT:
-        raise ValueError(f"{path}: format: expected {FORMAT!r}, got {results.get('format')!r}")
+    try:
+        results = upgrade_results(_read_json(path), Path(out))
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from exc
     return write_report(results, Path(out))
 
 
@@ -662,12 +859,20 @@ __all__ = [
     "ROWS",
     "Budget",
     "CurveRecorder",
+    "FORMAT",
     "Plan",
     "get_budget",
     "make_plan",
+    "mean_curve",
     "report_from_folder",
     "reproduce",
     "row_config",
+    "row_summary",
+    "run_folder",
     "scale_schedule",
+    "seed_list",
+    "significance",
     "train_method",
+    "upgrade_results",
+    "write_curves",
 ]

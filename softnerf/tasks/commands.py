@@ -17,10 +17,14 @@ def check_run(run: Path) -> None:
 
 
 def robot_spec(run: Path, robot: Path | None = None) -> Any:
-    """The simulated robot a run was trained on: `robot` (a robot.json), else the robot.json of the
-    dataset named in RUN/dataset.json; None if neither exists."""
+    """The simulated robot a run was trained on: `robot` (a robot.json), else a robot.json in the run
+    folder (or beside the model file: a shipped model such as models/trunk_fast), else the robot.json
+    of the dataset named in RUN/dataset.json; None if none exists."""
     if robot is not None:
         return TrunkSpec.load(robot)
+    here = Path(run) if Path(run).is_dir() else Path(run).parent
+    if (here / "robot.json").is_file():
+        return TrunkSpec.load(here / "robot.json")
     data = run_dataset(run)
     if data is not None and (data / "robot.json").is_file():
         return TrunkSpec.load(data / "robot.json")
