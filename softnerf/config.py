@@ -125,21 +125,64 @@ class FieldConfig:
 
 @dataclass
 class TRBSTConfig:
-    """The TRBST baseline (Hu, Lin, Lipson) as PAPER.md describes it."""
+    """The TRBST baseline (Hu, Lin, Lipson). The defaults are our runs so far (PAPER.md's description
+    plus the changes named below); `TRBSTConfig.faithful()` is TRBST as its released code does it
+    (github.com/H-Y-H-Y-H/SelfSimRobot: model.py, func.py, train.py, eval/eval.py), each switch's
+    faithful value named in its comment."""
 
-    pos_frequencies: int = 10
+    pos_frequencies: int = 10  # model.py PositionalEncoder(n_freqs=10, log_space=True), both inputs
     cmd_frequencies: int = 10
-    branch_width: int = 128
-    occupancy_threshold: float = 0.5  # level set of the occupancy used as the TRBST shape
+    branch_width: int = 128  # model.py FBV_SM(d_filter=128)
+    occupancy_threshold: float = 0.5  # the surface level (until calibrated, see `level_from`)
     # Ours, not PAPER.md's: with relu, one step that pushes o1 below zero everywhere ends training (every
     # ray renders 0, no gradient reaches any weight; measured on `default`: dead after ~60 iterations).
     # softplus keeps a gradient, and the o1 bias starts at `init_density_bias` so that a ray through the
     # whole box starts near 0.2 rather than ~5 (64 samples without transmittance).
+    # Faithful: relu (func.py raw2outputs / OM_rendering: 1 - exp(-relu(o1))) and None (PyTorch's default
+    # init of the output layer, model.py); their trainer restarts a run that dies (see methods/trbst.py).
     density_activation: Literal["relu", "softplus"] = "softplus"
-    init_density_bias: float = -5.0
+    init_density_bias: float | None = -5.0
     # TRBST's silhouette MSE, or the BCE of Eq. 8 that SoftNeRF uses (ours: with the robot on ~1.5% of the
-    # pixels, MSE settles on an empty robot; the pixel is clamped to (0, 1) with a pass-through gradient)
+    # pixels, MSE settles on an empty robot; the pixel is clamped to (0, 1) with a pass-through gradient).
+    # Faithful: "mse" (train.py: mse_loss(rgb_map, image) on the unclamped pixel sum).
     mask_loss: Literal["mse", "bce"] = "bce"
+    # "ours": ReLU after every layer of both branches and a 256 -> 256 -> 128 -> 32 -> 2 decoder;
+    # "released" (model.py FBV_SM): each branch Linear -> ReLU -> Linear (no ReLU after the second), the
+    # joined 2w features decoded Linear(2w, w) -> ReLU -> Linear(w, w/4) -> Linear(w/4, 2), no ReLU
+    # between the last two.
+    architecture: Literal["ours", "released"] = "ours"
+    # the encoding's frequencies: 2^k pi (ours, NeRF's paper) or 2^k (False: model.py PositionalEncoder)
+    encoding_pi: bool = True
+    # what the point encoding sees: the point in the normalised scene frame ([-1, 1] over the box; ours)
+    # or in metres from the scene's centre ("metres": func.py samples points in metres, the arm's
+    # workspace centred on the origin)
+    pos_input: Literal["normalized", "metres"] = "normalized"
+    # the normalised commands ([-1, 1] over each cable's range) are multiplied by this before the
+    # encoding. Faithful: pi / 2, the span of their motor angles (+-90 deg, in radians: func.py
+    # model_forward, arm_angle / 180 * pi)
+    cmd_scale: float = 1.0
+    # the per-sample value the pixel sums, alpha * v(o0): v = sigmoid (ours) or "none", o0 itself
+    # (func.py raw2outputs / OM_rendering: alpha * raw[..., 0])
+    value_activation: Literal["sigmoid", "none"] = "sigmoid"
+    # where the Q samples of a ray lie: section midpoints of [near, far], jittered per ray in training
+    # (ours), or "released" (func.py sample_stratified): Q points from near to far with both ends, each
+    # moved inside its bin by one random offset shared by all rays of the batch, in training and in
+    # inference alike (their model_forward always perturbs)
+    sampling: Literal["midpoints", "released"] = "midpoints"
+    # the value whose level set is the shape: the opacity alpha (ours), or "contribution", the sample's
+    # term of the pixel sum alpha * v(o0) (eval/eval.py: the points with alpha * o0 > 0.1)
+    shape_value: Literal["alpha", "contribution"] = "alpha"
+    # how the surface level is chosen: "meshes" (ours: the best inside-IoU on labelled points of the
+    # training configurations' 3D meshes, information TRBST never had), "masks" (from its own training
+    # signal: the level whose silhouettes best match the training masks, `trbst.calibrate_level_on_masks`)
+    # or "fixed" (`occupancy_threshold` as given; eval/eval.py takes 0.1)
+    level_from: Literal["meshes", "masks", "fixed"] = "meshes"
+    # the part of their restart rule a new model can take by itself (train.py restarts, with fresh
+    # weights, a run whose validation loss stalls, as a dead relu field's does): draw the initial weights
+    # again, up to 1000 times (their n_restarts), while o1 <= 0 on a grid over the whole scene for every
+    # probed command (relu: no gradient anywhere). Faithful: True; a death later in training needs the
+    # trainer's restart.
+    redraw_dead_init: bool = False
 
     def __post_init__(self) -> None:
         _check("trbst.", self, {
@@ -147,7 +190,29 @@ class TRBSTConfig:
             "cmd_frequencies": (_at_least(0), "an integer >= 0"),
             "branch_width": (_at_least(1), "an integer >= 1"),
             "occupancy_threshold": (lambda v: isinstance(v, int | float) and 0 < v < 1, "a number in (0, 1)"),
+            "cmd_scale": (_positive, "a number > 0"),
         })  # fmt: skip
+        for name in ("encoding_pi", "redraw_dead_init"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"trbst.{name}: expected a bool, got {getattr(self, name)!r}")
+        bias = self.init_density_bias
+        if bias is not None and (isinstance(bias, bool) or not isinstance(bias, int | float)):
+            raise ValueError(f"trbst.init_density_bias: expected None or a number, got {bias!r}")
+
+    @classmethod
+    def faithful(cls, **changes: Any) -> TRBSTConfig:
+        """TRBST as its released code does it (the switches above at their faithful values), with
+        `changes` on top (e.g. smaller widths for a test). The surface level comes from the training
+        masks; 0.1 (eval/eval.py's level) stands until it is calibrated."""
+        import math
+
+        released: dict[str, Any] = dict(
+            density_activation="relu", init_density_bias=None, mask_loss="mse", architecture="released",
+            encoding_pi=False, pos_input="metres", cmd_scale=math.pi / 2, value_activation="none",
+            sampling="released", shape_value="contribution", level_from="masks", occupancy_threshold=0.1,
+            redraw_dead_init=True,
+        )  # fmt: skip
+        return cls(**{**released, **changes})
 
 
 @dataclass
