@@ -20,7 +20,7 @@ import trimesh
 from PIL import Image
 
 from softnerf.cli import main as cli_main
-from softnerf.config import PRESETS, preset
+from softnerf.config import PRESETS, TRBSTConfig, preset
 from softnerf.data import load_dataset, simulate_dataset
 from softnerf.eval import report as eval_report
 from softnerf.eval.metrics import MASK_KEYS
@@ -114,13 +114,13 @@ def metrics_doc(out: Path, run: str) -> dict:
 # ---------------------------------------------------------------- the pipeline
 
 
-def test_report_holds_our_three_rows_and_the_papers_with_the_metrics_json_numbers(reproduction):
+def test_report_holds_our_rows_and_the_papers_with_the_metrics_json_numbers(reproduction):
     out, results = reproduction
     text = (out / "report.md").read_text()
     rows = table2(text)
     ours = [r for r in rows if r[1] == "ours"]
     paper = [r for r in rows if r[1] == "paper"]
-    assert [r[0] for r in ours] == ["TRBST (baseline)", "w/o error-guide", "SoftNeRF"]
+    assert [r[0] for r in ours] == ["TRBST (released code)", "TRBST (baseline)", "w/o error-guide", "SoftNeRF"]
     assert [r[0] for r in paper] == list(PAPER_ROWS)
     for r in paper:
         assert tuple(float(x) for x in r[3:6]) == PAPER_ROWS[r[0]]
@@ -337,8 +337,12 @@ def test_budgets_and_presets_share_one_vocabulary():
 def test_rows_are_configs_of_the_base():
     base = preset("tiny")
     cfgs = {row: row_config(row, base) for row in ROWS}
-    assert [c.method for c in cfgs.values()] == ["trbst", "softnerf", "softnerf"]
-    assert [c.train.error_guide for c in cfgs.values()] == [False, False, True]
+    assert [c.method for c in cfgs.values()] == ["trbst", "trbst", "softnerf", "softnerf"]
+    assert [c.train.error_guide for c in cfgs.values()] == [False, False, False, True]
+    faithful = cfgs.pop("trbst_faithful")  # the released TRBST at the budget's size, its own training
+    assert faithful.trbst == TRBSTConfig.faithful(pos_frequencies=4, cmd_frequencies=2, branch_width=32)
+    assert faithful.trbst.level_from == "masks" and faithful.train.lr_mlp == 5e-4
+    assert faithful.train.center_crop_iters == 200 and faithful.train.adam_beta2 == 0.999
     for cfg in cfgs.values():  # nothing else changes, and the base is left as it was
         assert cfg.field == base.field and cfg.render == base.render and cfg.train.iters == base.train.iters
     assert base.train.error_guide is True and base.method == "softnerf"

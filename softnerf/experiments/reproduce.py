@@ -62,7 +62,7 @@ import torch
 import trimesh
 import tyro
 
-from softnerf.config import SCALED_SCHEDULE, Config, PresetName, scale_schedule
+from softnerf.config import SCALED_SCHEDULE, Config, PresetName, TRBSTConfig, scale_schedule
 from softnerf.config import preset as make_preset
 from softnerf.data import load_dataset
 from softnerf.data.labelled import LabelledPoints, configs_with_meshes, labelled_points
@@ -89,6 +89,7 @@ from softnerf.experiments.table2_report import (
     table_values,
     write_report,
 )
+from softnerf.model.methods.trbst import FAITHFUL_TRAIN
 from softnerf.render.mesh import padded_bounds
 from softnerf.train.trainer import Trainer, finish_run
 from softnerf.utils import atomic_write_text, json_ready, pick_evenly, resolve_device, write_json
@@ -122,8 +123,19 @@ def _with(changes: dict[str, Any]) -> Callable[[Config], Config]:
 
 
 # The rows of Table II in the paper's order: name -> its config from the budget's (scaled) preset.
+def _trbst_faithful(base: Config) -> Config:
+    """TRBST as its released code does it (`TRBSTConfig.faithful`, `FAITHFUL_TRAIN`) at the budget's
+    network size; its surface level comes from the training masks (`finish_run`), and its Fig. 4 points
+    use the released level (0.1)."""
+    sizes = {k: getattr(base.trbst, k) for k in ("pos_frequencies", "cmd_frequencies", "branch_width")}
+    cfg = _with({"method": "trbst", **FAITHFUL_TRAIN})(base)
+    cfg.trbst = TRBSTConfig.faithful(**sizes)
+    return cfg
+
+
 ROWS: dict[str, Callable[[Config], Config]] = {
-    "trbst": _with({"method": "trbst", "train.error_guide": False}),  # as published: uniform pixels
+    "trbst_faithful": _trbst_faithful,
+    "trbst": _with({"method": "trbst", "train.error_guide": False}),  # ours: two changes (ROW_NOTES)
     "softnerf_no_error_guide": _with({"method": "softnerf", "train.error_guide": False}),  # the ablation
     "softnerf": _with({"method": "softnerf", "train.error_guide": True}),
 }

@@ -33,13 +33,18 @@ from softnerf.eval.report import DIRTY_SUFFIX, format_value, markdown_table
 from softnerf.utils import atomic_write_text
 
 ROW_LABELS = {
+    "trbst_faithful": "TRBST (released code)",
     "trbst": "TRBST (baseline)",
     "softnerf_no_error_guide": "w/o error-guide",
     "softnerf": "SoftNeRF",
 }
-SHORT_LABELS = {"trbst": "TRBST"}  # in running text
-ROW_COLORS = {"trbst": "tab:red", "softnerf_no_error_guide": "tab:orange", "softnerf": "tab:blue"}
+SHORT_LABELS = {"trbst": "TRBST", "trbst_faithful": "TRBST (released)"}  # in running text
+ROW_COLORS = {"trbst_faithful": "tab:purple", "trbst": "tab:red", "softnerf_no_error_guide": "tab:orange", "softnerf": "tab:blue"}
 ROW_NOTES = {
+    "trbst_faithful": "TRBST as its released code (H-Y-H-Y-H/SelfSimRobot) does it: its layers, inputs, "
+    "raw value and relu density, MSE, sampling, Adam at 5e-4 with a centre crop for 200 steps, a dead "
+    "initialisation re-drawn; its level from the training masks. Not reproduced: whole-image batches, "
+    "the plateau schedule and the restart of a run that dies during training (`TRBSTConfig.faithful`).",
     "trbst": "TRBST runs here with two changes of ours, without which it learned nothing at this budget: "
     "softplus for relu in its density, and the BCE silhouette loss of Eq. 8 for its MSE (`TRBSTConfig`).",
 }
@@ -627,6 +632,14 @@ def render_report(results: Mapping[str, Any]) -> str:
                 f"(seeds {', '.join(s for s, _ in levels)}), the levels with the best inside-IoU "
                 f"({', '.join(format(lv['iou'], '.3f') for _, lv in levels)})"
             )
+        if "frames" in first:  # from the training masks (TRBST's level_from="masks")
+            lines += [
+                f"{name}'s shape is {level_text.replace('inside-IoU', 'silhouette IoU')} on "
+                f"{len(first['frames'])} training views' masks, no 3D mesh (`calibrate_level_on_masks`; its "
+                "Fig. 4 points use the released level 0.1). " + ROW_NOTES.get(method, ""),
+                "",
+            ]
+            continue
         lines += [
             f"{name}'s shape is {level_text} on {len(first['configs'])} training configurations' meshes "
             "(`SelfModel.calibrate_surface`"

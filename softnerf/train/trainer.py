@@ -43,6 +43,7 @@ from softnerf.data.dataset import transforms_fingerprint
 from softnerf.data.labelled import configs_with_meshes, labelled_points
 from softnerf.model.losses import psnr
 from softnerf.model.methods import RayOptions
+from softnerf.model.methods.trbst import calibrate_level_on_masks
 from softnerf.model.selfmodel import SelfModel
 from softnerf.render.rays import pixel_rays
 from softnerf.train.samplers import ErrorGuidedPixelSampler, SilhouetteBoxSampler, UniformPixelSampler
@@ -171,7 +172,7 @@ class Trainer:
             groups.append({"params": grid_params, "lr": self.tcfg.lr, "base_lr": self.tcfg.lr, "eps": 1e-15})
         if variance:
             groups.append({"params": variance, "lr": self.tcfg.lr_variance, "base_lr": self.tcfg.lr_variance})
-        self.optimizer = torch.optim.Adam(groups, betas=(0.9, 0.99))
+        self.optimizer = torch.optim.Adam(groups, betas=(0.9, self.tcfg.adam_beta2))
         self.iteration = 0
         self.elapsed = 0.0
         self.callbacks: list[Any] = []  # f(trainer) called every log_every iterations
@@ -215,7 +216,8 @@ class Trainer:
         if self.box_sampler is not None:
             parts.append(self.box_sampler.sample(image_ids, t.box_rays, self.generator))
             n_uniform -= t.box_rays
-        parts.append(self.uniform.sample(image_ids, n_uniform, self.generator))
+        centre = it < t.center_crop_iters
+        parts.append(self.uniform.sample(image_ids, n_uniform, self.generator, centre_half=centre))
         idx = torch.cat(parts, dim=0)
         img, col, row = idx.unbind(-1)
         rays_o, rays_d = pixel_rays(
@@ -601,11 +603,19 @@ def _prepare_run(
 def finish_run(trainer: Trainer, dataset: Any) -> SelfModel:
     """The end of a training into a run folder: the model's own error on its training images (the
     reference of damage detection) in meta["train_error"]; the surface level of a method that
-    calibrates it, when the training split has ground-truth meshes, in meta["occupancy_level"]; then
+    calibrates it, in meta["occupancy_level"]: from the training masks (TRBST's `level_from="masks"`),
+    or from the training split's ground-truth meshes where it has them; then
     RUN/model.pt and RUN/summary.json."""
     model, out = trainer.model, trainer.out
     summary = training_summary(trainer)
     model.meta["train_error"] = summary
+    mask_level = calibrate_level_on_masks(model, dataset)  # None unless the method's level is from masks
+    if mask_level is not None:
+        model.meta["occupancy_level"] = mask_level
+        print(
+            f"{model.method} surface level {mask_level['level']:.3g} "
+            f"(silhouette IoU {mask_level['iou']:.3f} on {len(mask_level['frames'])} training views)"
+        )
     if model.calibrates_surface and configs_with_meshes(dataset, "train"):
         level = model.calibrate_surface(labelled_points(dataset, model.scene_box, "train"))
         model.meta["occupancy_level"] = level

@@ -39,11 +39,11 @@ CANDIDATE_LEVELS = np.concatenate([np.geomspace(0.005, 0.1, 14, endpoint=False),
 MAX_REDRAWS = 1000  # train.py: n_restarts
 
 # The released training settings that `TrainConfig` has fields for, as `section.field` overrides (train.py:
-# Adam at a constant 5e-4, one image per step, its pixels uniform). Not here, as the trainer has no
-# switch for them: a whole image per step (every pixel once; rays_per_image = W * H comes closest), its
-# centre half (frac 0.5 per side) for the first 200 steps, Adam's betas (0.9, 0.999), ReduceLROnPlateau
-# (factor 0.1, patience 20 validations) on the validation loss, and a restart (fresh weights and
-# optimiser, up to 1000 times) when a validation loss equals the one before (a dead relu field).
+# Adam (0.9, 0.999) at a constant 5e-4, one image per step, its pixels uniform, from the image's centre
+# half for the first 200 steps). Not here, as the trainer has no switch for them: a whole image per
+# step (every pixel once; rays_per_image = W * H comes closest), ReduceLROnPlateau (factor 0.1,
+# patience 20 validations) on the validation loss, and a restart (fresh weights and optimiser, up to
+# 1000 times) when a validation loss equals the one before (a dead relu field).
 FAITHFUL_TRAIN: dict[str, Any] = {
     "train.lr_mlp": 5e-4,
     "train.warmup_iters": 0,
@@ -51,6 +51,8 @@ FAITHFUL_TRAIN: dict[str, Any] = {
     "train.images_per_iter": 1,
     "train.error_guide": False,
     "train.box_rays": 0,
+    "train.center_crop_iters": 200,
+    "train.adam_beta2": 0.999,
 }
 
 
