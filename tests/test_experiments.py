@@ -120,7 +120,12 @@ def test_report_holds_our_rows_and_the_papers_with_the_metrics_json_numbers(repr
     rows = table2(text)
     ours = [r for r in rows if r[1] == "ours"]
     paper = [r for r in rows if r[1] == "paper"]
-    assert [r[0] for r in ours] == ["TRBST (released code)", "TRBST (baseline)", "w/o error-guide", "SoftNeRF"]
+    assert [r[0] for r in ours] == [
+        "TRBST (released code)",
+        "TRBST (baseline)",
+        "w/o error-guide",
+        "SoftNeRF",
+    ]
     assert [r[0] for r in paper] == list(PAPER_ROWS)
     for r in paper:
         assert tuple(float(x) for x in r[3:6]) == PAPER_ROWS[r[0]]

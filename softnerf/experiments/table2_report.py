@@ -39,7 +39,12 @@ ROW_LABELS = {
     "softnerf": "SoftNeRF",
 }
 SHORT_LABELS = {"trbst": "TRBST", "trbst_faithful": "TRBST (released)"}  # in running text
-ROW_COLORS = {"trbst_faithful": "tab:purple", "trbst": "tab:red", "softnerf_no_error_guide": "tab:orange", "softnerf": "tab:blue"}
+ROW_COLORS = {
+    "trbst_faithful": "tab:purple",
+    "trbst": "tab:red",
+    "softnerf_no_error_guide": "tab:orange",
+    "softnerf": "tab:blue",
+}
 ROW_NOTES = {
     "trbst_faithful": "TRBST as its released code (H-Y-H-Y-H/SelfSimRobot) does it: its layers, inputs, "
     "raw value and relu density, MSE, sampling, Adam at 5e-4 with a centre crop for 200 steps, a dead "
