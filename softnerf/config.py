@@ -280,7 +280,7 @@ class TrainConfig:
     log_every: int = 50
     checkpoint_every: int = 2000
     seed: int = 0
-    threads: int = 0  # 0 = all cores
+    threads: int = 0  # 0 = the idle cores: those not kept busy by other processes (utils.idle_cores)
 
     def __post_init__(self) -> None:
         _check("train.", self, {

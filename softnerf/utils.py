@@ -336,11 +336,26 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
     return torch.device(device)
 
 
+def idle_cores() -> int:
+    """The cores this process may run on (its CPU affinity) less those other processes keep busy (the
+    1-minute load average, rounded), at least 1: on a busy machine more threads than idle cores only
+    contend with the other jobs for the same cores."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    try:
+        busy = round(os.getloadavg()[0])
+    except (AttributeError, OSError):
+        busy = 0
+    return max(1, min(cores, cores - busy))
+
+
 def setup_cpu(threads: int = 0) -> None:
-    """Flush denormals (measured: up to 2.5x faster steps on this CPU) and use all cores."""
+    """Flush denormals (measured: up to 2.5x faster steps on this CPU) and set torch's thread count:
+    `threads`, or with 0 the idle cores (`idle_cores`)."""
     torch.set_flush_denormal(True)
-    if threads > 0:
-        torch.set_num_threads(threads)
+    torch.set_num_threads(threads if threads > 0 else idle_cores())
 
 
 def denormals_flushed() -> bool:

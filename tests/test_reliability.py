@@ -839,3 +839,20 @@ def test_verbosity_flags_set_the_one_handler(capsys):
     handlers = logging.getLogger("softnerf").handlers
     assert len(handlers) == 1
     main(["--version"])  # back to the default level for the tests after this one
+
+
+def test_threads_zero_takes_the_idle_cores(monkeypatch):
+    from softnerf import utils
+
+    monkeypatch.setattr(utils.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3})
+    for load, want in ((0.0, 4), (1.2, 3), (2.6, 1), (9.0, 1)):
+        monkeypatch.setattr(utils.os, "getloadavg", lambda load=load: (load, load, load))
+        assert utils.idle_cores() == want
+    before = torch.get_num_threads()
+    try:
+        utils.setup_cpu(0)
+        assert torch.get_num_threads() == 1  # load 9 on 4 cores
+        utils.setup_cpu(2)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
