@@ -106,12 +106,14 @@ def main(argv: list[str] | None = None) -> None:
         p.error(f"--rows: unknown row {unknown[0]!r}; choose from {', '.join(ROWS)}")
     args.out.mkdir(parents=True, exist_ok=True)
     load = os.getloadavg()[0]
+    commit = git_version(ROOT)  # the tree the trainings start from (it may change while they run)
     with ThreadPoolExecutor(max_workers=len(names) if args.parallel else 1) as pool:
         rows = dict(zip(names, pool.map(lambda n: run_row(n, args), names), strict=True))
     result = {
         "benchmark": "precision",
         "data": str(args.data),
-        "commit": git_version(ROOT),
+        "commit": commit,
+        "commit_at_end": git_version(ROOT),
         "machine": machine_info(),
         "load_at_start": load,
         "iters": args.iters,
