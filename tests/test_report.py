@@ -15,9 +15,9 @@ from softnerf.eval.plots import (
     OVERLAY_MISSED,
     figure_camera,
     mask_overlay,
-    plot_convergence,
 )
 from softnerf.eval.report import command_line, format_value, machine_info, markdown_table
+from softnerf.experiments.table2_report import plot_fig4
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -63,7 +63,7 @@ def test_convergence_plot_is_a_png_and_draws_gaps(tmp_path):
         {"iter": 10, "seconds": 1.5, "completion_ratio_2cm": 80.0, "chamfer_l1_cm": 0.5},
     ]
     path = tmp_path / "fig.png"
-    plot_convergence({"a": curve, "b": []}, path, labels={"a": "A"}, colors={"a": "tab:red"})
+    plot_fig4({"a": curve, "b": []}, path, labels={"a": "A"}, colors={"a": "tab:red"})
     assert path.read_bytes()[:8] == PNG_SIGNATURE
     with Image.open(path) as im:
         assert im.width > 200

@@ -8,7 +8,6 @@ ground-truth mesh look exactly alike where they agree.
 from __future__ import annotations
 
 import io
-import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -51,62 +50,6 @@ def save_png(path: Path, image: np.ndarray) -> None:
 
 
 # ---------------------------------------------------------------- Fig. 4
-def _series(curve: Sequence[Mapping[str, Any]], x_key: str, y_key: str) -> tuple[np.ndarray, np.ndarray]:
-    """x, y of one curve; missing or non-finite y (a failed mesh's distance) -> NaN (a gap)."""
-    xs, ys = [], []
-    for point in curve:
-        y = point.get(y_key)
-        xs.append(float(point[x_key]))
-        ys.append(float(y) if y is not None and math.isfinite(float(y)) else math.nan)
-    return np.asarray(xs), np.asarray(ys)
-
-
-def plot_convergence(
-    curves: Mapping[str, Sequence[Mapping[str, Any]]],
-    path: Path,
-    labels: Mapping[str, str] | None = None,
-    title: str = "",
-    colors: Mapping[str, str] | None = None,
-) -> None:
-    """Fig. 4: completion ratio (2 cm, %) and Chamfer-L1 (cm) against iterations and training seconds.
-
-    Args:
-        curves: name -> evaluation points, each with "iter", "seconds", "completion_ratio_2cm" and
-            "chamfer_l1_cm" (None or inf for a failed mesh: drawn as a gap).
-        path: the PNG to write.
-        labels: name -> legend label.
-        title: the figure title.
-        colors: name -> matplotlib colour (default: the colour cycle).
-    """
-    plt = _pyplot()
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), sharex="col")
-    panels = [
-        ("iter", "completion_ratio_2cm", axes[0, 0]),
-        ("seconds", "completion_ratio_2cm", axes[0, 1]),
-        ("iter", "chamfer_l1_cm", axes[1, 0]),
-        ("seconds", "chamfer_l1_cm", axes[1, 1]),
-    ]
-    for x_key, y_key, ax in panels:
-        for method, curve in curves.items():
-            if not curve:
-                continue
-            x, y = _series(curve, x_key, y_key)
-            label = (labels or {}).get(method, method)
-            ax.plot(x, y, marker="o", markersize=3, color=(colors or {}).get(method), label=label)
-        ax.grid(alpha=0.3)
-    axes[0, 0].set_ylabel("completion ratio, 2 cm (%)")
-    axes[1, 0].set_ylabel("Chamfer-L1 (cm)")
-    axes[1, 0].set_xlabel("training iterations")
-    axes[1, 1].set_xlabel("training wall-clock (s, evaluations excluded)")
-    for ax in axes[1]:
-        finite = [v for c in curves.values() for v in _series(c, "iter", "chamfer_l1_cm")[1] if v > 0]
-        if finite:
-            ax.set_yscale("log")
-    axes[0, 0].legend(loc="lower right")
-    fig.suptitle(title or "Convergence on the curve configurations (Fig. 4)")
-    save_figure(fig, path)
-
-
 # ---------------------------------------------------------------- shapes (Fig. 3)
 def figure_camera(
     scene_box: np.ndarray, width: int = 320, elevation_deg: float = 25.0, azimuth_deg: float = -60.0
@@ -254,7 +197,6 @@ __all__ = [
     "figure_camera",
     "mask_overlay",
     "model_image",
-    "plot_convergence",
     "plot_shapes",
     "render_shape",
     "save_figure",
