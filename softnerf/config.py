@@ -276,6 +276,9 @@ class TrainConfig:
     # iterations (0: never), and Adam's second-moment decay (ours 0.99, PyTorch's and theirs 0.999)
     center_crop_iters: int = 0
     adam_beta2: float = 0.99
+    # TRBST's released rule: a field that has died (no gradient reaches any weight) starts again from
+    # fresh weights and a fresh optimiser state, checked at every log row (the iteration count goes on)
+    restart_dead: bool = False
     # bookkeeping
     log_every: int = 50
     checkpoint_every: int = 2000

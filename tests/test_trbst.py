@@ -247,3 +247,25 @@ def test_a_tiny_faithful_training_runs_and_takes_its_level_from_the_masks(tmp_pa
     pts = np.random.default_rng(0).uniform(dataset.scene_box[0], dataset.scene_box[1], (64, 3))
     c = dataset.cable_length_range.mean(axis=1)
     assert np.array_equal(loaded.sdf(pts, c), model.sdf(pts, c))
+
+
+def test_a_dead_field_is_restarted_with_fresh_weights(tmp_path):
+    """train.restart_dead: a relu field pushed dead (o1 < 0 everywhere) is found at the next log row and
+    drawn again; without the switch it stays dead."""
+    data = simulate_dataset(tmp_path / "d", preset="tiny", configs=3, views=4, resolution=32, test_configs=1,
+                            progress=False, workers=1)  # fmt: skip
+    for restart in (False, True):
+        cfg = tiny()
+        cfg.method = "trbst"
+        cfg.trbst = TRBSTConfig.faithful(pos_frequencies=4, cmd_frequencies=2, branch_width=32)
+        cfg.train.iters, cfg.train.log_every, cfg.train.restart_dead = 2, 1, restart
+        trainer = Trainer(cfg, load_dataset(data), device="cpu", progress=False)
+        net = trainer.net
+        assert not net.is_dead()  # redraw_dead_init gave a live field
+        with torch.no_grad():
+            net.field.decoder[-1].bias[1] = -1e4  # every o1 far below zero: relu passes nothing
+        assert net.is_dead()
+        trainer.train()
+        assert net.is_dead() is not restart
+        restarts = trainer.model.meta.get("dead_restarts", 0)
+        assert restarts >= 1 if restart else restarts == 0

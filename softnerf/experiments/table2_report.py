@@ -48,8 +48,8 @@ ROW_COLORS = {
 ROW_NOTES = {
     "trbst_faithful": "TRBST as its released code (H-Y-H-Y-H/SelfSimRobot) does it: its layers, inputs, "
     "raw value and relu density, MSE, sampling, Adam at 5e-4 with a centre crop for 200 steps, a dead "
-    "initialisation re-drawn; its level from the training masks. Not reproduced: whole-image batches, "
-    "the plateau schedule and the restart of a run that dies during training (`TRBSTConfig.faithful`).",
+    "field re-drawn at initialisation and restarted during training; its level from the training masks. "
+    "Not reproduced: whole-image batches and the plateau schedule (`TRBSTConfig.faithful`).",
     "trbst": "TRBST runs here with two changes of ours, without which it learned nothing at this budget: "
     "softplus for relu in its density, and the BCE silhouette loss of Eq. 8 for its MSE (`TRBSTConfig`).",
 }

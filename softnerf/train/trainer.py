@@ -364,6 +364,8 @@ class Trainer:
                 )
                 if log_path is not None:
                     self._append_log(log_path, row)
+                if t.restart_dead and self.net.is_dead():
+                    self.restart_dead_field()
                 for cb in self.callbacks:
                     cb(self)
             if self.out is not None and self.iteration % t.checkpoint_every == 0:
@@ -376,6 +378,14 @@ class Trainer:
             self.model.meta.update({"iterations": self.iteration, "train_seconds": self.elapsed})
             self.model.save(self.out / "model.pt")
         return self.model
+
+    def restart_dead_field(self) -> None:
+        """`train.restart_dead`: fresh field weights (the method's `reset_field`) and optimiser state."""
+        self.net.reset_field()
+        self.optimizer.state.clear()
+        self.model.meta["dead_restarts"] = int(self.model.meta.get("dead_restarts", 0)) + 1
+        log.warning("%s: the field died; restarted from fresh weights at iteration %d", self.net.name,
+                    self.iteration)  # fmt: skip
 
     def _log_row(self, acc: list[StepStats]) -> dict[str, float]:
         mean = {k: float(np.mean([getattr(s, k) for s in acc])) for k in StepStats.__dataclass_fields__}

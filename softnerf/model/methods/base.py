@@ -95,6 +95,15 @@ class SelfModelNet(nn.Module):
     def initialize(self) -> None:
         """Called once on a new model, before training (e.g. a geometric initialisation)."""
 
+    def is_dead(self) -> bool:
+        """Whether the field can no longer learn (no gradient reaches any weight); a method whose field
+        can die overrides this and `reset_field`."""
+        return False
+
+    def reset_field(self) -> None:
+        """Fresh initial weights for the field (called by the trainer's `train.restart_dead`)."""
+        raise NotImplementedError(f"{self.name}: its field cannot die, so it is never reset")
+
     @property
     def hash_grid(self) -> nn.Module | None:
         """The field's hash grid, for progressive levels and its learning rate; None without one."""

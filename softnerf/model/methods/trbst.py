@@ -41,9 +41,10 @@ MAX_REDRAWS = 1000  # train.py: n_restarts
 # The released training settings that `TrainConfig` has fields for, as `section.field` overrides (train.py:
 # Adam (0.9, 0.999) at a constant 5e-4, one image per step, its pixels uniform, from the image's centre
 # half for the first 200 steps). Not here, as the trainer has no switch for them: a whole image per
-# step (every pixel once; rays_per_image = W * H comes closest), ReduceLROnPlateau (factor 0.1,
-# patience 20 validations) on the validation loss, and a restart (fresh weights and optimiser, up to
-# 1000 times) when a validation loss equals the one before (a dead relu field).
+# step (every pixel once; rays_per_image = W * H comes closest) and ReduceLROnPlateau (factor 0.1,
+# patience 20 validations) on the validation loss. Their restart (fresh weights and optimiser when a
+# validation loss equals the one before: a dead relu field) is `train.restart_dead`, which checks the
+# field itself (`is_dead`) at every log row and keeps the iteration count.
 FAITHFUL_TRAIN: dict[str, Any] = {
     "train.lr_mlp": 5e-4,
     "train.warmup_iters": 0,
@@ -53,6 +54,7 @@ FAITHFUL_TRAIN: dict[str, Any] = {
     "train.box_rays": 0,
     "train.center_crop_iters": 200,
     "train.adam_beta2": 0.999,
+    "train.restart_dead": True,
 }
 
 
@@ -188,6 +190,10 @@ class TRBST(SelfModelNet):
                 return
             self.field.reset_parameters()
         log.warning("TRBST: the field is still dead after %d draws of its initial weights", MAX_REDRAWS)
+
+    def reset_field(self) -> None:
+        self.field.reset_parameters()
+        self.initialize()
 
     @torch.no_grad()
     def is_dead(self, resolution: int = 12) -> bool:
