@@ -215,7 +215,7 @@ def test_box_rays_leave_uniform_rays_over_the_whole_frame(tiny_data):
     trainer = Trainer(cfg, load_dataset(tiny_data), device="cpu", progress=False)
     batch_idx = []
     orig = trainer.uniform.sample
-    trainer.uniform.sample = lambda ids, n, g: batch_idx.append(n) or orig(ids, n, g)
+    trainer.uniform.sample = lambda ids, n, g, **kw: batch_idx.append(n) or orig(ids, n, g, **kw)
     trainer.sample_batch(0)
     assert batch_idx == [cfg.train.rays_per_image - 16]
     with pytest.raises(ValueError, match="train.box_rays"):
