@@ -109,8 +109,7 @@ class KinematicSDFField(nn.Module):
                 num_cables, cfg.deform_width, cfg.deform_depth, cfg.deform_frequencies
             )
         xyz_dim = 3 if cfg.include_xyz else 0
-        self._concat_dim = cfg.kinematic_features if cfg.kinematic_concat else 0
-        in_dim = xyz_dim + self.hash_grid.output_dim + self._concat_dim
+        in_dim = xyz_dim + self.hash_grid.output_dim + (cfg.kinematic_features if cfg.kinematic_concat else 0)
         s_dims = [in_dim] + [cfg.sdf_width] * (cfg.sdf_depth - 1) + [1 + cfg.geo_features]
         self.sdf_decoder = _mlp(s_dims, activation=lambda: nn.Softplus(beta=100))
         c_dims = [3 + 3 + cfg.geo_features] + [cfg.color_width] * (cfg.color_depth - 1) + [3]

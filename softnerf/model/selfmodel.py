@@ -187,8 +187,7 @@ class SelfModel:
     @property
     def has_colors(self) -> bool:
         """Whether the method has a colour decoder (`mesh(..., colors=True)`): SoftNeRF yes, TRBST no."""
-        field = self.net.field
-        return callable(getattr(field, "color", None)) and callable(getattr(field, "sdf_and_features", None))
+        return self.net.has_colors
 
     def mesh(
         self,
@@ -227,7 +226,6 @@ class SelfModel:
         """(V, 4) uint8 RGBA: the colour decoder at each vertex of `surface` (metres), looking along the
         negative vertex normal (marching cubes' normals point outward), for kinematic features f_k
         (1, K). Call under no_grad."""
-        field = self.net.field
         dev = self.device
         verts = torch.from_numpy(np.array(surface.vertices, dtype=np.float32)).to(dev)
         normals = torch.from_numpy(np.array(surface.vertex_normals, dtype=np.float32)).to(dev)
@@ -235,9 +233,7 @@ class SelfModel:
         rgb = []
         for i in range(0, verts.shape[0], chunk):
             x = self.net.norm.points(verts[i : i + chunk])  # the field's normalised frame
-            fk = f_k.expand(x.shape[0], -1)
-            _, h = field.sdf_and_features(x, fk)
-            rgb.append(field.color(x, dirs[i : i + chunk], h))
+            rgb.append(self.net.color_at(x, dirs[i : i + chunk], f_k.expand(x.shape[0], -1)))
         rgb8 = (torch.cat(rgb).clamp(0.0, 1.0) * 255.0).round().to(torch.uint8).cpu().numpy()
         return np.concatenate([rgb8, np.full((len(rgb8), 1), 255, dtype=np.uint8)], axis=1)
 

@@ -29,13 +29,9 @@ class UniformPixelSampler:
         """-> (len(image_ids) * n, 3) rows of (image, column, row); with `centre_half`, only from the
         centre half of the image (rows and columns from a quarter to three quarters)."""
         B = image_ids.shape[0]
-        if centre_half:
-            r0, c0 = round(self.height / 4), round(self.width / 4)
-            cols = torch.randint(c0, self.width - c0, (B, n), generator=generator)
-            rows = torch.randint(r0, self.height - r0, (B, n), generator=generator)
-        else:
-            cols = torch.randint(0, self.width, (B, n), generator=generator)
-            rows = torch.randint(0, self.height, (B, n), generator=generator)
+        r0, c0 = (round(self.height / 4), round(self.width / 4)) if centre_half else (0, 0)
+        cols = torch.randint(c0, self.width - c0, (B, n), generator=generator)
+        rows = torch.randint(r0, self.height - r0, (B, n), generator=generator)
         ids = image_ids[:, None].expand(B, n)
         return torch.stack([ids, cols, rows], dim=-1).reshape(-1, 3)
 

@@ -95,6 +95,13 @@ class SelfModelNet(nn.Module):
     def initialize(self) -> None:
         """Called once on a new model, before training (e.g. a geometric initialisation)."""
 
+    has_colors = False  # whether the method has a colour decoder (`color_at`)
+
+    def color_at(self, x: torch.Tensor, view_dirs: torch.Tensor, f_k: torch.Tensor) -> torch.Tensor:
+        """The colour decoder at normalised points x (N, 3), seen along view_dirs (N, 3), for per-point
+        kinematic features f_k (N, K): RGB (N, 3) in [0, 1]. Only where `has_colors`."""
+        raise NotImplementedError(f"{self.name}: no colour decoder")
+
     def is_dead(self) -> bool:
         """Whether the field can no longer learn (no gradient reaches any weight); a method whose field
         can die overrides this and `reset_field`."""

@@ -29,6 +29,12 @@ VISIBLE_WEIGHT = 1e-4
 class SoftNeRF(SelfModelNet):
     name = "softnerf"
     field: KinematicSDFField
+    has_colors = True
+
+    def color_at(self, x: Tensor, view_dirs: Tensor, f_k: Tensor) -> Tensor:
+        """Eq. 5 at points x: c = D_gamma(x, v, h), h from the SDF decoder (Eq. 4)."""
+        _, h = self.field.sdf_and_features(x, f_k)
+        return self.field.color(x, view_dirs, h)
 
     def make_field(self) -> nn.Module:
         return KinematicSDFField(self.cfg.field, self.norm.num_cables)
@@ -114,8 +120,7 @@ class SoftNeRF(SelfModelNet):
                 r, s = (weights > VISIBLE_WEIGHT).nonzero(as_tuple=True)
                 if r.numel():
                     pts = oh[r] + dh[r] * mid[r, s, None]
-                    _, h = field.sdf_and_features(pts, fh[r])
-                    color.index_add_(0, r, weights[r, s, None] * field.color(pts, dh[r], h))
+                    color.index_add_(0, r, weights[r, s, None] * self.color_at(pts, dh[r], fh[r]))
                 rgb[rays] = color + (1.0 - acc)[:, None] * background
         out = {"mask": mask, "depth": depth}
         if rgb is not None:
