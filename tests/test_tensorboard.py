@@ -12,7 +12,6 @@ import pytest
 from softnerf.cli import main
 from softnerf.config import tiny
 from softnerf.data import simulate_dataset
-from softnerf.train.tensorboard_log import last_row
 from softnerf.train.trainer import LOG_FIELDS, train_run
 
 pytest.importorskip("tensorboard")  # the `tensorboard` extra (in `dev`: CI has it)
@@ -87,12 +86,3 @@ def test_without_the_package_the_error_names_the_option_before_any_work(
     assert err.startswith("softnerf train: error: --tensorboard: needs the tensorboard package")
     assert "pip install tensorboard" in err
     assert not run.exists()
-
-
-def test_last_row_reads_the_last_whole_row(tmp_path):
-    path = tmp_path / "log.csv"
-    fields = ["iter", "loss"]
-    path.write_text("iter,loss\n")
-    assert last_row(path, fields) is None
-    path.write_text("iter,loss\n" + "".join(f"{i},{i / 10}\n" for i in range(1, 3000)) + "3000,0.")
-    assert last_row(path, fields) == {"iter": 2999.0, "loss": 299.9}  # the torn last line left out

@@ -176,6 +176,7 @@ class Trainer:
         self.iteration = 0
         self.elapsed = 0.0
         self.callbacks: list[Any] = []  # f(trainer) called every log_every iterations
+        self.last_log_row: dict[str, float] | None = None  # the row last appended to log.csv
 
     @torch.no_grad()
     def init_background(self) -> None:
@@ -357,7 +358,7 @@ class Trainer:
             acc.append(stats)
             bar.update(1)
             if self.iteration % t.log_every == 0 or self.iteration == total:
-                row = self._log_row(acc)
+                row = self.last_log_row = self._log_row(acc)
                 acc = []
                 bar.set_postfix(
                     loss=f"{row['loss']:.4f}", psnr=f"{row['psnr']:.1f}", mask_err=f"{row['mask_error']:.3f}"
@@ -569,7 +570,7 @@ def train_run(
                 out / "dataset.json",
                 json.dumps({"data": str(Path(data).resolve()), "transforms_sha256": fingerprint}, indent=2),
             )
-        board = TensorBoardLog(out, LOG_FIELDS, start=trainer.iteration) if tensorboard else None
+        board = TensorBoardLog(out, start=trainer.iteration) if tensorboard else None
         if board is not None:
             trainer.callbacks.append(board)
         try:
