@@ -6,9 +6,11 @@ fused hash-grid kernel and with the pure-PyTorch grid (the code before the kerne
 
 Every `--eval-every` iterations the model is meshed at `--resolution` for `--configs` test
 configurations (evenly picked) and scored against their ground truth; the evaluation's time is kept out
-of the clock (`experiments.reproduce.CurveRecorder`). The paper's quality (Table II, SoftNeRF): completion
-ratio >= 95.375 %, accuracy <= 0.241 cm, completeness <= 0.766 cm, all three at one evaluation. A row
-stops at the first evaluation that reaches it, or at `--iters`. Each row runs in its own process.
+of the clock (`experiments.reproduce.CurveRecorder`); each point also holds the precision metrics
+(F-scores, tip error), so the row says where they stand when the paper's quality is reached.
+The paper's quality (Table II, SoftNeRF): completion ratio >= 95.375 %, accuracy <= 0.241 cm,
+completeness <= 0.766 cm, all three at one evaluation. A row stops at the first evaluation that
+reaches it, or at `--iters`. Each row runs in its own process.
 Benchmarks here are noisy: compare the rows of one run, and read the load printed with them.
 """
 
@@ -70,7 +72,8 @@ def run_row(args: argparse.Namespace) -> dict:
         if len(recorder.points) > before:
             p = recorder.points[-1]
             print(f"  iter {p['iter']:>5}  step time {p['step_seconds']:>7.1f} s  "
-                  f"ratio {p['completion_ratio_2cm']}  acc {p['accuracy_cm']}  comp {p['completeness_cm']}",
+                  f"ratio {p['completion_ratio_2cm']}  acc {p['accuracy_cm']}  comp {p['completeness_cm']}  "
+                  f"F@2mm {p['fscore_2mm']}  tip {p['tip_error_mm']} mm",
                   flush=True)  # fmt: skip
             if reached(p):
                 raise StopAtQuality

@@ -66,6 +66,7 @@ from softnerf.config import SCALED_SCHEDULE, Config, PresetName, TRBSTConfig, sc
 from softnerf.config import preset as make_preset
 from softnerf.data import load_dataset
 from softnerf.data.labelled import LabelledPoints, configs_with_meshes, labelled_points
+from softnerf.eval.body import fit_body
 from softnerf.eval.evaluate import evaluate
 from softnerf.eval.metrics import (
     DEFAULT_POINTS,
@@ -74,6 +75,7 @@ from softnerf.eval.metrics import (
     mean_metrics,
     point_metrics,
     sample_surface,
+    shape_metrics,
 )
 from softnerf.eval.plots import figure_camera, plot_shapes
 from softnerf.eval.report import SOURCE_ROOT, command_line, git_state, machine_info
@@ -98,7 +100,8 @@ log = logging.getLogger(__name__)
 
 FORMAT = "softnerf-reproduce/2"
 FORMAT_V1 = "softnerf-reproduce/1"  # one seed, results["methods"][row] the run's record
-CURVE_FIELDS = ["method", "seed", "iter", "seconds", "step_seconds", *MESH_KEYS, "failed"]
+CURVE_KEYS = (*MESH_KEYS, "tip_error_mm")  # the metrics of every Fig. 4 point
+CURVE_FIELDS = ["method", "seed", "iter", "seconds", "step_seconds", *CURVE_KEYS, "failed"]
 # the cheaper surface calibration of every Fig. 4 point (a method that calibrates its level)
 CURVE_CONFIGS = 2
 CURVE_POINTS = 10_000
@@ -316,6 +319,7 @@ class CurveRecorder:
             if path is None:
                 raise ValueError(f"{dataset.root}: test configuration {c} has no ground-truth mesh (meshes/)")
             self.gt_points[c] = sample_surface(_load_mesh(path), n_points, seed=1)
+        self.gt_bodies = {c: fit_body(points) for c, points in self.gt_points.items()}
         self.points: list[dict[str, Any]] = []
         self.eval_seconds = 0.0  # time spent in evaluations after start()
         self._t0: float | None = None
@@ -325,7 +329,8 @@ class CurveRecorder:
         self.eval_seconds = 0.0
 
     def measure(self, model: Any) -> tuple[dict[str, float], int]:
-        """Mean mesh metrics over the curve configurations and the number of empty predictions."""
+        """Mean mesh metrics and tip error over the curve configurations, and the number of empty
+        predictions."""
         per_config: dict[str, dict[str, float]] = {}
         failed = 0
         for c in self.configs:
@@ -335,7 +340,11 @@ class CurveRecorder:
                 failed += 1
             else:
                 pred_points = sample_surface(pred, self.n_points, seed=0)
-                per_config[str(c)] = point_metrics(pred_points, self.gt_points[c])
+                gt_points = self.gt_points[c]
+                per_config[str(c)] = {
+                    **point_metrics(pred_points, gt_points),
+                    **shape_metrics(pred_points, gt_points, gt_body=self.gt_bodies[c]),
+                }
         return mean_metrics(per_config), failed
 
     def calibrate(self, model: Any) -> dict[str, Any] | None:
@@ -360,7 +369,7 @@ class CurveRecorder:
             "iter": int(iteration),
             "seconds": round(max(0.0, seconds), 3),
             "step_seconds": round(float(step_seconds), 3),
-            **json_ready({k: mean[k] for k in MESH_KEYS}),  # inf (a failed mesh) -> None
+            **json_ready({k: mean[k] for k in CURVE_KEYS}),  # inf (a failed mesh) -> None
             "failed": failed,
         }
         if level is not None:
@@ -535,7 +544,7 @@ def mean_curve(curves: Sequence[Sequence[dict[str, Any]]]) -> list[dict[str, Any
 
     One curve is returned as it is. Otherwise each point holds "iter", "n" (seeds), the mean "seconds"
     and "step_seconds", "failed" (empty curve-configuration meshes, summed over the seeds) and, for each
-    metric of `MESH_KEYS`, the mean over the seeds (None where any seed's value is None: an empty mesh
+    metric of `CURVE_KEYS`, the mean over the seeds (None where any seed's value is None: an empty mesh
     everywhere), "<key>_min" and "<key>_max" (over the seeds that have a value) and "<key>_std" (sample
     std, None below two values or where any is missing).
     """
@@ -552,7 +561,7 @@ def mean_curve(curves: Sequence[Sequence[dict[str, Any]]]) -> list[dict[str, Any
         point: dict[str, Any] = {"iter": int(points[0]["iter"]), "n": len(points)}
         for key in ("seconds", "step_seconds"):
             point[key] = round(float(np.mean([float(p[key]) for p in points])), 3)
-        for key in MESH_KEYS:
+        for key in CURVE_KEYS:
             values = [p.get(key) for p in points]
             present = [float(v) for v in values if v is not None]
             complete = len(present) == len(values)
