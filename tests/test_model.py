@@ -373,3 +373,37 @@ def test_deformation_only_field_needs_the_warp():
         FieldConfig(kinematic_concat=False)
     field_cfg = FieldConfig(deformation=True, kinematic_concat=False)
     assert field_cfg.kinematic_concat is False
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [{}, {"include_xyz": False}, {"deformation": True}, {"deformation": True, "kinematic_concat": False}],
+    ids=["paper", "no-xyz", "deformation", "warp-only"],
+)
+def test_inference_query_equals_the_training_graph(changes, monkeypatch):
+    """The no-autograd path (blocks of rows, the decoder's first layer in parts, a shared F_k computed
+    once) gives the values of the concatenated-input forward, for one F_k shared by all points and for
+    one per point, across block boundaries."""
+    import softnerf.model.fields as fields
+
+    monkeypatch.setattr(fields, "INFERENCE_ROWS", 64)
+    cfg = tiny()
+    for key, value in changes.items():
+        setattr(cfg.field, key, value)
+    torch.manual_seed(0)
+    field = SelfModel.create(cfg, BOX, RANGE, device="cpu").net.field
+    with torch.no_grad():  # a trained-looking field: no zero weights from the geometric init
+        for p in field.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    x = torch.rand(300, 3) * 2 - 1
+    cables = torch.rand(300, RANGE.shape[0]) * 2 - 1
+    for f_k in (field.kinematic_features(cables[:1]).expand(300, -1), field.kinematic_features(cables)):
+        f_k = f_k.detach()
+        sdf, h = field.sdf_and_features(x, f_k)  # grad mode: the training forward
+        assert sdf.requires_grad
+        with torch.no_grad():
+            sdf_i, h_i = field.sdf_and_features(x, f_k)
+        assert not sdf_i.requires_grad
+        assert torch.allclose(sdf_i, sdf, atol=1e-5, rtol=1e-5)
+        assert torch.allclose(h_i, h, atol=1e-5, rtol=1e-5)
+        assert sdf.std() > 1e-3  # the values vary: the comparison is not between constants

@@ -15,6 +15,8 @@ from torch import nn
 from softnerf.config import FieldConfig
 from softnerf.model.encoders import PositionalEncoding, make_hash_grid
 
+INFERENCE_ROWS = 16384  # points per block of a query without autograd (its activations fit in cache)
+
 
 class SceneNormalization(nn.Module):
     """World points (metres) <-> the unit scene frame; cable lengths -> [-1, 1] over their range."""
@@ -169,13 +171,57 @@ class KinematicSDFField(nn.Module):
         return f_k
 
     def sdf_and_features(self, x: torch.Tensor, f_k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x: (N, 3) normalised points, f_k: (N, K) -> SDF (N,) in normalised units, h (N, G)."""
+        """x: (N, 3) normalised points, f_k: (N, K) -> SDF (N,) in normalised units, h (N, G).
+
+        Without autograd (renders, meshes, planning) the same function is evaluated by
+        `_sdf_and_features_inference`."""
+        if not torch.is_grad_enabled():
+            return self._sdf_and_features_inference(x, f_k)
         if self.deformation is not None:
             f_k, cables = f_k[:, : self.cfg.kinematic_features], f_k[:, self.cfg.kinematic_features :]
             x = x + self.deformation(x, cables)
         f_g = self.hash_grid((x + 1.0) * 0.5)
         out = self.sdf_decoder(self._decoder_input(x, f_g, f_k))
         return out[:, 0], out[:, 1:]
+
+    def _sdf_and_features_inference(
+        self, x: torch.Tensor, f_k: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`sdf_and_features` for queries without autograd, in blocks of `INFERENCE_ROWS` points so that
+        every activation stays in the CPU's cache. The decoder's first layer is applied in parts,
+        W [x, F_g, F_k] + b = W_x x + W_g F_g + (W_k F_k + b), with no concatenated input, and its F_k part
+        is computed once when every point shares one F_k (one cable setting: a render or a mesh)."""
+        first, rest = self.sdf_decoder[0], self.sdf_decoder[1:]
+        n_xyz = 3 if self.cfg.include_xyz else 0
+        n_grid = self.hash_grid.output_dim
+        w_xyz, w_grid = first.weight[:, :n_xyz], first.weight[:, n_xyz : n_xyz + n_grid]
+        w_kin = first.weight[:, n_xyz + n_grid :]
+        n_kin = self.cfg.kinematic_features
+        shared = f_k.shape[0] == 1 or f_k.stride(0) == 0
+        shared_bias = None
+        if shared and self.cfg.kinematic_concat:
+            shared_bias = torch.addmm(first.bias, f_k[:1, :n_kin], w_kin.t())
+        elif shared:
+            shared_bias = first.bias[None]
+        sdf = torch.empty(x.shape[0], device=x.device, dtype=x.dtype)
+        feats = torch.empty(x.shape[0], rest[-1].out_features - 1, device=x.device, dtype=x.dtype)
+        for i in range(0, x.shape[0], INFERENCE_ROWS):
+            xi = x[i : i + INFERENCE_ROWS]
+            fi = f_k[:1] if shared else f_k[i : i + INFERENCE_ROWS]
+            if self.deformation is not None:
+                xi = xi + self.deformation(xi, fi[:, n_kin:].expand(xi.shape[0], -1))
+            if shared_bias is not None:
+                h = torch.addmm(shared_bias, self.hash_grid((xi + 1.0) * 0.5), w_grid.t())
+            else:
+                h = torch.nn.functional.linear(self.hash_grid((xi + 1.0) * 0.5), w_grid, first.bias)
+                if self.cfg.kinematic_concat:
+                    h.addmm_(fi[:, :n_kin], w_kin.t())
+            if n_xyz:
+                h.addmm_(xi, w_xyz.t())
+            out = rest(h)
+            sdf[i : i + INFERENCE_ROWS] = out[:, 0]
+            feats[i : i + INFERENCE_ROWS] = out[:, 1:]
+        return sdf, feats
 
     def _decoder_input(self, x: torch.Tensor, f_g: torch.Tensor, f_k: torch.Tensor) -> torch.Tensor:
         parts = ([x] if self.cfg.include_xyz else []) + [f_g] + ([f_k] if self.cfg.kinematic_concat else [])

@@ -1,12 +1,15 @@
 """Mesh extraction: a field (SDF or occupancy) on a grid, then marching cubes on its level set.
 
 A dense 256^3 grid is 16.7 M field queries. Coarse-to-fine sampling queries the full-resolution
-grid only in blocks near the surface: the field is first sampled on every `block`-th grid point (a
-sub-grid of the fine grid, so those values are reused), a block is refined where its coarse corners
-change sign or come closer to the surface than the block's diagonal (SDF mode), and refined blocks
-are dilated by one block. Everywhere else the fine grid holds the coarse sign at a large magnitude,
-so marching cubes produces the same triangles as the dense grid wherever the surface lies inside
-refined blocks (always, for a field that is 1-Lipschitz, as an SDF is).
+grid only in cells near the surface, level by level: the field is first sampled on every `block`-th
+grid point (a sub-grid of the fine grid, so those values are reused); a block is split into halves
+(the corners of its sub-blocks queried) where its corners change sign or (SDF mode) where every
+corner lies within L times the block's diagonal of the surface, L the bound on the gradient norm. A
+block that fails both tests holds no surface if the SDF is L-Lipschitz (a surface point in it would be
+within one diagonal of each corner), so its points take its corners' sign at a large magnitude, and
+marching cubes produces the triangles of the dense grid. Occupancy fields have no distance to test:
+blocks next to a sign change are split too, and a part thinner than about two coarse cells can be
+missed.
 """
 
 from __future__ import annotations
@@ -37,6 +40,8 @@ class SampledGrid:
         spacing: (3,) distance between neighbouring grid points per axis, metres.
         n_queries: number of points the field was queried at.
         refined: (R, R, R) bool, where `values` are exact field values (all True for a dense grid).
+        surface_box: (2, 3) int, a [min, max) index box outside which `values` has one sign (no
+            surface); None: the whole grid.
     """
 
     values: np.ndarray
@@ -44,6 +49,7 @@ class SampledGrid:
     spacing: np.ndarray
     n_queries: int
     refined: np.ndarray
+    surface_box: np.ndarray | None = None
 
 
 def _check_bounds(bounds: np.ndarray | torch.Tensor) -> np.ndarray:
@@ -102,9 +108,34 @@ def _query_indices(
 
 
 def _block_edges(resolution: int, block: int) -> np.ndarray:
-    """Fine-grid indices of the coarse grid: 0, block, 2 block, ..., and the last index."""
+    """Fine-grid indices of the grid of one level: 0, block, 2 block, ..., and the last index."""
     edges = np.arange(0, resolution - 1, block)
     return np.append(edges, resolution - 1)
+
+
+def _children(edges: np.ndarray, sub_edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per axis, for each block of `edges`: the index of its first sub-block in `sub_edges` and how
+    many there are (a level's grid points are a subset of the next level's)."""
+    parent = np.searchsorted(edges, sub_edges[:-1], side="right") - 1
+    first = np.searchsorted(parent, np.arange(len(edges) - 1), side="left")
+    count = np.bincount(parent, minlength=len(edges) - 1)
+    return first, count
+
+
+def _block_points(blocks: np.ndarray, edges: np.ndarray, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    """Flat fine-grid indices of the points that (n, 3) blocks own, block by block, and how many each
+    owns: e[b] <= i < e[b + 1] per axis, and the last index too for the last block (so every point has
+    exactly one owner per level)."""
+    lo = edges[blocks]
+    hi = edges[blocks + 1] + (blocks == len(edges) - 2)
+    size = int((hi - lo).max(initial=0))
+    offsets = np.stack(np.meshgrid(*[np.arange(size)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    pts = lo[:, None, :] + offsets[None]
+    inside = (pts < hi[:, None, :]).all(-1)
+    return np.ravel_multi_index(tuple(pts[inside].T), (resolution,) * 3), inside.sum(1)
+
+
+_CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
 
 
 def sample_grid(
@@ -112,11 +143,12 @@ def sample_grid(
     bounds: np.ndarray | torch.Tensor,
     resolution: int = 256,
     level: float = 0.0,
-    chunk: int = 2**18,
+    chunk: int = 2**16,
     coarse_to_fine: bool = True,
     inside: Inside = "negative",
     device: torch.device | str = "cpu",
-    coarse_resolution: int = 64,
+    coarse_resolution: int = 32,
+    lipschitz: float = 1.5,
 ) -> SampledGrid:
     """Sample a field on a `resolution`^3 grid spanning `bounds`, signed inside-positive.
 
@@ -129,7 +161,9 @@ def sample_grid(
         coarse_to_fine: query the full grid only near the surface (see the module docstring).
         inside: "negative" for an SDF (inside < level), "positive" for occupancy (inside > level).
         device: where the query points are put.
-        coarse_resolution: points per axis of the coarse pass (about; the block size is an integer).
+        coarse_resolution: points per axis of the coarsest level (about; the block size is an integer).
+        lipschitz: the bound L on the SDF's gradient norm the block test assumes (SDF mode): a block
+            is refined when all its corners are within L x its diagonal of the surface.
 
     NaN field values count as outside (with a warning: a NaN is no evidence of surface); +-inf
     become large finite values of the same sign.
@@ -140,6 +174,8 @@ def sample_grid(
         raise ValueError(f"resolution: need at least 2 grid points per axis, got {resolution}")
     if chunk < 1:
         raise ValueError(f"chunk: must be positive, got {chunk}")
+    if not lipschitz >= 1.0:
+        raise ValueError(f"lipschitz: an SDF's gradient bound is at least 1, got {lipschitz}")
     b = _check_bounds(bounds)
     origin = b[0]
     spacing = (b[1] - b[0]) / (resolution - 1)
@@ -156,50 +192,83 @@ def sample_grid(
         _clean(values)
         return SampledGrid(values, origin, spacing, n_queries, np.ones((r, r, r), dtype=bool))
 
-    # Coarse pass on the sub-grid of block corners.
+    shape = (r, r, r)
+    known = np.zeros(r**3, dtype=bool)  # exact field values (the rest: a filled sign)
+    values = np.zeros(r**3, dtype=np.float32)
+
+    def query(flat: np.ndarray) -> int:
+        idx = np.unravel_index(flat, shape)
+        fine, n = _query_indices(sdf_fn, idx, origin, spacing, chunk, device, level, inside)
+        _clean(fine)
+        values[flat] = fine
+        known[flat] = True
+        return n
+
+    # The coarsest level: every block corner, and every point filled with its block's sign (correct
+    # for the blocks found empty below; the points of the others are queried or filled later).
     edges = _block_edges(r, block)
-    nc = len(edges)
-    cidx = tuple(edges[a].ravel() for a in np.indices((nc, nc, nc), dtype=np.int32))
-    coarse, n_queries = _query_indices(sdf_fn, cidx, origin, spacing, chunk, device, level, inside)
-    coarse = coarse.reshape(nc, nc, nc)
-    _clean(coarse)
-
-    # Blocks (coarse cells) that may hold surface: sign change among the 8 corners, or (SDF) a
-    # corner nearer to the surface than the block's diagonal.
-    corners = [
-        coarse[i : nc - 1 + i, j : nc - 1 + j, k : nc - 1 + k] for i in (0, 1) for j in (0, 1) for k in (0, 1)
-    ]
-    cmin = np.minimum.reduce(corners)
-    cmax = np.maximum.reduce(corners)
-    hit = (cmin <= 0) & (cmax >= 0)
-    if inside == "negative":
-        diag = float(np.linalg.norm(spacing * block))
-        hit |= np.minimum.reduce([np.abs(c) for c in corners]) < diag
-    hit = ndimage.binary_dilation(hit, structure=np.ones((3, 3, 3), dtype=bool))
-
-    # Fine cells of refined blocks -> fine points to query (a point belongs to up to 8 cells).
-    cell_block = np.searchsorted(edges, np.arange(r - 1), side="right") - 1
-    cells = hit[np.ix_(cell_block, cell_block, cell_block)]
-    refined = np.zeros((r, r, r), dtype=bool)
-    for i in (0, 1):
-        for j in (0, 1):
-            for k in (0, 1):
-                refined[i : r - 1 + i, j : r - 1 + j, k : r - 1 + k] |= cells
-
-    # Fill: the nearest coarse value's sign at a large magnitude; then the exact refined values.
-    nearest = np.abs(np.arange(r)[:, None] - edges[None, :]).argmin(axis=1)
-    big = float(max(1.0, np.abs(coarse).max() * 10.0))
-    values = np.where(coarse >= 0, big, -big).astype(np.float32)[np.ix_(nearest, nearest, nearest)]
-    already = np.zeros((r, r, r), dtype=bool)
-    already[np.ix_(edges, edges, edges)] = True
-    values[np.ix_(edges, edges, edges)] = coarse
-    todo = refined & ~already
-    fidx = tuple(a.astype(np.int32) for a in np.nonzero(todo))
-    fine, n_fine = _query_indices(sdf_fn, fidx, origin, spacing, chunk, device, level, inside)
-    _clean(fine)
-    values[fidx] = fine
-    refined |= already
-    return SampledGrid(values, origin, spacing, n_queries + n_fine, refined)
+    nb = len(edges) - 1
+    n_queries = query(np.ravel_multi_index(np.ix_(edges, edges, edges), shape).ravel())
+    big = float(max(1.0, np.abs(values[known]).max() * 10.0))
+    blocks = np.stack(np.nonzero(np.ones((nb,) * 3, dtype=bool)), -1)
+    first = True
+    while True:
+        # Blocks that may hold surface: a sign change among the 8 corners or (SDF) every corner within
+        # L x the block's diagonal of the surface; the others are on one side, their points filled.
+        corner_idx = edges[blocks[:, None, :] + _CORNERS[None]]  # (n, 8, 3)
+        corners = values[np.ravel_multi_index(tuple(corner_idx.transpose(2, 0, 1)), shape)]
+        cmin, cmax = corners.min(1), corners.max(1)
+        hit = (cmin <= 0) & (cmax >= 0)
+        if inside == "negative":
+            hit |= np.abs(corners).max(1) < lipschitz * float(np.linalg.norm(spacing * block))
+        else:  # occupancy has no distance to test: a block next to a crossing is refined too
+            grid = np.zeros((nb,) * 3, dtype=bool)
+            grid[tuple(blocks[hit].T)] = True
+            grid = ndimage.binary_dilation(grid, structure=np.ones((3, 3, 3), dtype=bool))
+            hit = grid[tuple(blocks.T)]
+        sign = np.where(cmax > 0, big, -big).astype(np.float32)
+        if first and hit.any():  # every sign change lies in the box of the refined coarse blocks
+            surface_box = np.stack([edges[blocks[hit].min(0)], edges[blocks[hit].max(0) + 1] + 1])
+        elif first:
+            surface_box = np.zeros((2, 3), dtype=int)
+        if first:
+            counts = np.diff(edges)
+            counts[-1] += 1
+            per_block = np.zeros((nb,) * 3, dtype=np.float32)
+            per_block[tuple(blocks.T)] = sign
+            for axis in range(3):
+                per_block = np.repeat(per_block, counts, axis=axis)
+            coarse = np.flatnonzero(known)
+            per_block = per_block.reshape(-1)
+            per_block[coarse] = values[coarse]
+            values = per_block
+            first = False
+        else:
+            owned, per_block = _block_points(blocks[~hit], edges, r)
+            fill = np.repeat(sign[~hit], per_block)
+            free = ~known[owned]
+            values[owned[free]] = fill[free]
+        # The next level: halve the blocks (or go to single cells) and query the new corners of the
+        # sub-blocks of refined blocks.
+        finer = block // 2 if block % 2 == 0 else 1
+        sub_edges = _block_edges(r, finer)
+        child_first, child_count = _children(edges, sub_edges)
+        parents = blocks[hit]
+        ratio = int(child_count.max())
+        offsets = np.stack(np.meshgrid(*[np.arange(ratio)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        kids = child_first[parents][:, None, :] + offsets[None]
+        valid = (offsets[None] < child_count[parents][:, None, :]).all(-1)
+        blocks = kids[valid]
+        corner_idx = sub_edges[blocks[:, None, :] + _CORNERS[None]]
+        todo = np.zeros(r**3, dtype=bool)
+        todo[np.ravel_multi_index(tuple(corner_idx.reshape(-1, 3).T), shape)] = True
+        n_queries += query(np.flatnonzero(todo & ~known))
+        if finer == 1:  # every corner of a refined cell is exact
+            break
+        block, edges, nb = finer, sub_edges, len(sub_edges) - 1
+    values = values.reshape(shape)
+    known = known.reshape(shape)
+    return SampledGrid(values, origin, spacing, n_queries, known, surface_box)
 
 
 def _clean(values: np.ndarray) -> None:
@@ -231,11 +300,14 @@ def grid_to_mesh(grid: SampledGrid, largest_component: bool = False) -> trimesh.
         return trimesh.Trimesh()
     from skimage.measure import marching_cubes
 
+    lo, hi = (np.zeros(3, dtype=int), np.array(v.shape)) if grid.surface_box is None else grid.surface_box
+    v = v[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]  # the rest has no sign change
     # skimage's "ascent": values grow toward the object (inside-positive), so normals point outward.
     verts, faces, _, _ = marching_cubes(
         v, level=0.0, spacing=tuple(grid.spacing), gradient_direction="ascent"
     )
-    mesh = trimesh.Trimesh(vertices=verts + grid.origin, faces=faces, process=True)
+    origin = grid.origin + lo * grid.spacing
+    mesh = trimesh.Trimesh(vertices=verts + origin, faces=faces, process=True)
     if largest_component and len(mesh.faces):
         mesh = largest_connected_component(mesh)
     return mesh
@@ -257,12 +329,13 @@ def extract_mesh(
     bounds: np.ndarray | torch.Tensor,
     resolution: int = 256,
     level: float = 0.0,
-    chunk: int = 2**18,
+    chunk: int = 2**16,
     coarse_to_fine: bool = True,
     inside: Inside = "negative",
     largest_component: bool = False,
     device: torch.device | str = "cpu",
-    coarse_resolution: int = 64,
+    coarse_resolution: int = 32,
+    lipschitz: float = 1.5,
 ) -> trimesh.Trimesh:
     """Triangle mesh (metres) of the level set `sdf_fn(x) == level` inside `bounds`.
 
@@ -279,14 +352,15 @@ def extract_mesh(
             field such as TRBST's (inside where field > level).
         largest_component: keep only the connected component with the largest area.
         device: device of the query points.
-        coarse_resolution: grid points per axis of the coarse pass (about).
+        coarse_resolution: grid points per axis of the coarsest level (about).
+        lipschitz: the gradient bound of the SDF the coarse-to-fine test assumes (`sample_grid`).
 
     Returns:
         A Trimesh with outward normals; empty (no faces, a warning logged) where the field does not
         cross `level` inside the bounds. NaN field values count as outside.
     """
     grid = sample_grid(
-        sdf_fn, bounds, resolution, level, chunk, coarse_to_fine, inside, device, coarse_resolution
+        sdf_fn, bounds, resolution, level, chunk, coarse_to_fine, inside, device, coarse_resolution, lipschitz
     )
     return grid_to_mesh(grid, largest_component=largest_component)
 
