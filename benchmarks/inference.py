@@ -5,7 +5,7 @@ at 256^3 and a 1,000-candidate planning sweep, with 1 and 2 threads; seconds and
 
 `--baseline REV` also measures the code of git revision REV (exported with `git archive` into a
 temporary folder and run in a subprocess) on the same model, view and machine, and prints the ratios.
-Points/s counts the rows the field's SDF decoder evaluated. Benchmarks here are noisy: compare the rows
+Points/s counts the points the field's SDF was evaluated at. Benchmarks here are noisy: compare the rows
 of one run, and read the load printed with them.
 """
 
@@ -33,18 +33,19 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 class QueryCounter:
-    """Counts the points the field's SDF decoder sees (every SDF or colour query goes through it)."""
+    """Counts the points the field's SDF is evaluated at (every SDF or colour query goes through
+    `sdf_and_features`)."""
 
     def __init__(self, model: SelfModel):
         self.count = 0
-        decoder = model.net.field.sdf_decoder
-        forward = decoder.forward
+        field = model.net.field
+        forward = field.sdf_and_features
 
-        def counted(x: torch.Tensor) -> torch.Tensor:
+        def counted(x: torch.Tensor, f_k: torch.Tensor):
             self.count += x.shape[0]
-            return forward(x)
+            return forward(x, f_k)
 
-        decoder.forward = counted
+        field.sdf_and_features = counted
 
 
 def timed(fn, counter: QueryCounter, repeat: int) -> dict[str, float]:

@@ -100,11 +100,12 @@ def _hierarchical_steps(
     cfg: RenderConfig,
     deterministic: bool,
     last_sdf: bool,
+    sdf: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
-    """The `up_sample_steps` NeuS steps at inv_s = 64 * 2^i from the distances z (R, n): returns the
-    sorted distances and their SDF (the last step's included only when `last_sdf`) and each step's new
-    distances."""
-    sdf = sdf_at(z)
+    """The `up_sample_steps` NeuS steps at inv_s = 64 * 2^i from the distances z (R, n) (and their SDF,
+    when known): returns the sorted distances and their SDF (the last step's included only when
+    `last_sdf`) and each step's new distances."""
+    sdf = sdf_at(z) if sdf is None else sdf
     steps = cfg.up_sample_steps if cfg.n_importance > 0 else 0
     per_step = cfg.n_importance // max(steps, 1)
     new = []
@@ -170,17 +171,46 @@ def sample_along_rays(
 
 
 @torch.no_grad()
+def uniform_samples(
+    sdf_fn: SDFFn | None, rays_o: Tensor, rays_d: Tensor, near: Tensor, far: Tensor, n: int
+) -> tuple[Tensor, Tensor | None]:
+    """Inference: n evenly spaced distances in [near, far] (R, n) and the SDF at each (None without
+    `sdf_fn`)."""
+    z = _uniform(near, far, n)
+    return z, (None if sdf_fn is None else sdf_at(sdf_fn, rays_o, rays_d, z))
+
+
+def sdf_at(sdf_fn: SDFFn, rays_o: Tensor, rays_d: Tensor, z: Tensor) -> Tensor:
+    """The SDF (R, k) at distances z (R, k) along the rays."""
+    return _sdf_along(sdf_fn, rays_o, rays_d)(z)
+
+
 def search_samples(
-    sdf_fn: SDFFn, rays_o: Tensor, rays_d: Tensor, near: Tensor, far: Tensor, cfg: RenderConfig
+    sdf_fn: SDFFn,
+    rays_o: Tensor,
+    rays_d: Tensor,
+    near: Tensor,
+    far: Tensor,
+    cfg: RenderConfig,
+    uniform: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Inference: the Q uniform distances plus the Q importance distances of the NeuS steps (as
     `sample_along_rays` without jitter), all kept and sorted, with the SDF at each. Every value the
-    search computes is used, so a render needs no second pass over the samples."""
-    z = _uniform(near, far, cfg.n_uniform)
+    search computes is used, so a render needs no second pass over the samples. `uniform`: the
+    `uniform_samples` of these rays, when already computed."""
+    z, sdf = (
+        uniform if uniform is not None else uniform_samples(sdf_fn, rays_o, rays_d, near, far, cfg.n_uniform)
+    )
     z, sdf, _ = _hierarchical_steps(
-        _sdf_along(sdf_fn, rays_o, rays_d), rays_o, rays_d, z, cfg, deterministic=True, last_sdf=True
+        _sdf_along(sdf_fn, rays_o, rays_d), rays_o, rays_d, z, cfg, deterministic=True, last_sdf=True, sdf=sdf
     )
     return z, sdf
+
+
+def clearance(z: Tensor, sdf: Tensor) -> Tensor:
+    """(R,) a lower bound on the SDF along each ray between its first and last samples, for a
+    1-Lipschitz field: on a section of length l with end values a, b the SDF is at least (a + b - l) / 2."""
+    return (0.5 * (sdf[:, :-1] + sdf[:, 1:] - (z[:, 1:] - z[:, :-1]))).min(dim=-1).values
 
 
 def section_weights(sdf: torch.Tensor, inv_s: torch.Tensor | float) -> torch.Tensor:

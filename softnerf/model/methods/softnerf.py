@@ -15,15 +15,21 @@ from softnerf.model.losses import color_loss, eikonal_loss, mask_loss
 from softnerf.model.methods.base import Losses, RayOptions, SelfModelNet
 from softnerf.render.neus import (
     RenderOutput,
+    clearance,
     render_neus,
     sample_along_rays,
+    sdf_at,
     search_samples,
     section_weights,
+    uniform_samples,
 )
 from softnerf.render.rays import box_near_far
 
 # sections whose weight is below this are left out of the colour sum at inference (invisible)
 VISIBLE_WEIGHT = 1e-4
+# the bound on the SDF's gradient norm that inference assumes when it skips empty space (an exact SDF
+# has 1; the Eikonal term keeps a trained one near it)
+LIPSCHITZ = 1.5
 
 
 class SoftNeRF(SelfModelNet):
@@ -93,9 +99,11 @@ class SoftNeRF(SelfModelNet):
     ) -> dict[str, Tensor]:
         """Eq. 1, 2, 6 on the SDF at the ends of the sections between the search's samples (uniform and
         importance, `search_samples`), so no SDF gradient is needed; the colour decoder runs only at
-        the midpoints of sections with a visible weight."""
+        the midpoints of sections with a visible weight. Empty space is skipped: a ray whose uniform
+        samples, first every `stride`-th of them, then all, keep it farther from the surface than the
+        renderer's blur (8 / inv_s, times `LIPSCHITZ`; `clearance`) is rendered from those samples
+        alone, without the rest or the importance steps."""
         R, field = rays_o.shape[0], self.field
-        fk = f_k.expand(R, -1)
         o = self.norm.points(rays_o)
         box = self.render_box(self.cfg.render.box_margin) if box is None else box
         near, far, hit = box_near_far(o, rays_d, box)
@@ -104,13 +112,12 @@ class SoftNeRF(SelfModelNet):
         mask = torch.zeros(R, device=o.device)
         depth = torch.zeros(R, device=o.device)
         rgb = background.expand(R, 3).clone() if with_rgb else None
-        rays = hit.nonzero()[:, 0]
-        if rays.numel():
-            oh, dh, fh = o[rays], rays_d[rays], fk[rays]
-            z, sdf = search_samples(
-                lambda x, i: field.sdf(x, fh[i]), oh, dh, near[rays], far[rays], self.search_config(box)
-            )
-            weights = section_weights(sdf, field.inv_s())
+        inv_s = field.inv_s()
+
+        def composite(rays: Tensor, z: Tensor, sdf: Tensor) -> None:
+            if not rays.numel():
+                return
+            weights = section_weights(sdf, inv_s)
             acc = weights.sum(dim=-1)
             mid = 0.5 * (z[:, :-1] + z[:, 1:])
             mask[rays] = acc.clamp(0.0, 1.0)
@@ -119,9 +126,45 @@ class SoftNeRF(SelfModelNet):
                 color = torch.zeros(rays.numel(), 3, device=o.device)
                 r, s = (weights > VISIBLE_WEIGHT).nonzero(as_tuple=True)
                 if r.numel():
-                    pts = oh[r] + dh[r] * mid[r, s, None]
-                    color.index_add_(0, r, weights[r, s, None] * self.color_at(pts, dh[r], fh[r]))
+                    ray = rays[r]
+                    pts = o[ray] + rays_d[ray] * mid[r, s, None]
+                    color.index_add_(0, r, weights[r, s, None] * self.color_at(pts, rays_d[ray], fk_of(ray)))
                 rgb[rays] = color + (1.0 - acc)[:, None] * background
+
+        def fk_of(ray: Tensor) -> Tensor:  # F_k of each point's ray; one shared row stays one row
+            return f_k.expand(ray.shape[0], -1) if f_k.shape[0] == 1 else f_k[ray]
+
+        rays = hit.nonzero()[:, 0]
+        if rays.numel():
+            cfg = self.search_config(box)
+            n = cfg.n_uniform
+            reach = LIPSCHITZ * 8.0 / inv_s
+
+            def field_at(z: Tensor, columns: Tensor) -> Tensor:  # the SDF at z[:, columns] of `rays`
+                fn = lambda x, i: field.sdf(x, fk_of(rays[i]))  # noqa: E731
+                return sdf_at(fn, o[rays], rays_d[rays], z[:, columns])
+
+            # Every `stride`-th uniform sample first: the rays it keeps clear of the surface are done.
+            stride = next(k for k in (4, 3, 2, 1) if (n - 1) % k == 0)
+            z = uniform_samples(None, o[rays], rays_d[rays], near[rays], far[rays], n)[0]
+            coarse = torch.zeros(n, dtype=torch.bool, device=o.device)
+            coarse[::stride] = True
+            sdf = torch.empty_like(z)
+            sdf[:, coarse] = field_at(z, coarse)
+            close = clearance(z[:, coarse], sdf[:, coarse]) < reach
+            composite(rays[~close], z[~close][:, coarse], sdf[~close][:, coarse])
+            rays, z, sdf = rays[close], z[close], sdf[close]
+            if rays.numel() and stride > 1:  # the other uniform samples of the rest
+                sdf[:, ~coarse] = field_at(z, ~coarse)
+                close = clearance(z, sdf) < reach
+                composite(rays[~close], z[~close], sdf[~close])
+                rays, z, sdf = rays[close], z[close], sdf[close]
+            if rays.numel():  # the NeuS importance steps where the surface may be
+                fn = lambda x, i: field.sdf(x, fk_of(rays[i]))  # noqa: E731
+                z, sdf = search_samples(
+                    fn, o[rays], rays_d[rays], near[rays], far[rays], cfg, uniform=(z, sdf)
+                )
+                composite(rays, z, sdf)
         out = {"mask": mask, "depth": depth}
         if rgb is not None:
             out["rgb"] = rgb
