@@ -13,6 +13,7 @@ import torch
 from torch import nn
 
 from softnerf.config import FieldConfig
+from softnerf.model.activations import Softplus
 from softnerf.model.encoders import PositionalEncoding, make_hash_grid
 
 INFERENCE_ROWS = 16384  # points per block of a query without autograd (its activations fit in cache)
@@ -113,7 +114,7 @@ class KinematicSDFField(nn.Module):
         xyz_dim = 3 if cfg.include_xyz else 0
         in_dim = xyz_dim + self.hash_grid.output_dim + (cfg.kinematic_features if cfg.kinematic_concat else 0)
         s_dims = [in_dim] + [cfg.sdf_width] * (cfg.sdf_depth - 1) + [1 + cfg.geo_features]
-        self.sdf_decoder = _mlp(s_dims, activation=lambda: nn.Softplus(beta=100))
+        self.sdf_decoder = _mlp(s_dims, activation=lambda: Softplus(beta=100))
         c_dims = [3 + 3 + cfg.geo_features] + [cfg.color_width] * (cfg.color_depth - 1) + [3]
         self.color_decoder = _mlp(c_dims)
         self.variance = nn.Parameter(torch.tensor(cfg.init_variance))

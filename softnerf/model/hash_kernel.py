@@ -1,4 +1,6 @@
-"""The fused CPU kernel of the hash grid: its JIT build, and the autograd Functions around it.
+"""The fused CPU kernel of the hash grid: its JIT build, and the autograd Functions around it. The same
+build holds the SDF decoder's fused softplus (`csrc/softplus.cpp`, used by softnerf.model.activations),
+and SOFTNERF_HASH_KERNEL switches both.
 
 `csrc/hash_grid.cpp` holds three operators (forward, backward, double backward) with the maths of the
 pure-PyTorch `HashGrid.forward_torch`, threaded with OpenMP (at::parallel_for, over levels and points),
@@ -41,6 +43,8 @@ log = logging.getLogger(__name__)
 ENV_VAR = "SOFTNERF_HASH_KERNEL"
 MODES = ("auto", "off", "on")
 SOURCE = Path(__file__).parent / "csrc" / "hash_grid.cpp"
+# built into the same library: the decoder's fused softplus (softnerf.model.activations)
+SOURCES = (SOURCE, Path(__file__).parent / "csrc" / "softplus.cpp")
 _EXT_NAME = "softnerf_hash_grid"
 MAX_FEATURES = 16  # kMaxFeatures in the kernel (more features per level: the torch path)
 
@@ -82,7 +86,7 @@ def _build_tag() -> str:
             flags = next((line for line in f if line.startswith(("flags", "Features"))), "")
     except OSError:
         flags = ""
-    key = hashlib.sha1(SOURCE.read_bytes())
+    key = hashlib.sha1(b"".join(path.read_bytes() for path in SOURCES))
     key.update(torch.__version__.encode())
     key.update((flags or f"{platform.machine()} {platform.processor()}").encode())
     return key.hexdigest()[:12]
@@ -93,7 +97,7 @@ def _build() -> None:
 
     _ensure_ninja_on_path()
     log.info("loading the fused CPU hash-grid kernel (built on first use, then cached)")
-    common = {"sources": [str(SOURCE)], "extra_ldflags": ["-fopenmp"], "is_python_module": False}
+    common = {"sources": [str(p) for p in SOURCES], "extra_ldflags": ["-fopenmp"], "is_python_module": False}
     try:  # tuned for this CPU (AVX2 / AVX-512 where present): about twice as fast as the generic build
         cpp_extension.load(
             name=f"{_EXT_NAME}_{_build_tag()}", extra_cflags=["-O3", "-fopenmp", "-march=native"], **common
@@ -103,6 +107,7 @@ def _build() -> None:
         name = f"{_EXT_NAME}_generic_{_build_tag()}"
         cpp_extension.load(name=name, extra_cflags=["-O3", "-fopenmp"], **common)
     torch.ops.softnerf_hash.double_backward  # noqa: B018 (raises if the operators did not register)
+    torch.ops.softnerf_act.softplus_double_backward  # noqa: B018
 
 
 def available(required: bool = False) -> bool:
