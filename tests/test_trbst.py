@@ -205,6 +205,7 @@ def test_the_mask_level_recovers_the_level_of_a_known_silhouette():
     data = _SphereData(radius=0.5 * float(model.net.norm.scale))
     assert model.net.calibrates_on_masks and not model.calibrates_surface  # meshes are never read
     found = calibrate_level_on_masks(model, data, views=4, stride=1)
+    assert model.calibrate_on_training_masks(data)["level"] == found["level"]  # the trainer's hook
     assert found["level"] == pytest.approx(0.4, abs=0.051) and found["iou"] > 0.9
     assert model.config.trbst.occupancy_threshold == found["level"] and found["frames"] == [0, 2, 3, 5]
     # the level set seen through the masks is the sphere
@@ -214,6 +215,7 @@ def test_the_mask_level_recovers_the_level_of_a_known_silhouette():
     for level_from in ("meshes", "fixed"):
         other = _model(TRBSTConfig(**SMALL, level_from=level_from))
         assert calibrate_level_on_masks(other, data) is None
+        assert other.calibrate_on_training_masks(data) is None  # the method hook the trainer calls
         assert other.config.trbst.occupancy_threshold == 0.5
     with pytest.raises(ValueError, match="stride"):
         calibrate_level_on_masks(model, data, stride=0)

@@ -252,6 +252,12 @@ class SelfModel:
         found = self.net.calibrate_surface(values, samples.inside)
         return None if found is None else {**found, "configs": samples.configs}
 
+    def calibrate_on_training_masks(self, dataset: Any) -> dict[str, Any] | None:
+        """Choose the surface level of a method that takes it from its own training signal (TRBST with
+        `level_from="masks"`) on the training split's masks, and keep it: {"level", "iou", "frames"}.
+        None (nothing changed) for the other methods. No 3D mesh is read."""
+        return self.net.calibrate_on_training_masks(self, dataset)
+
     def render(
         self, camera: Any, cable_lengths: Any, chunk: int = 8192, with_rgb: bool = True
     ) -> dict[str, np.ndarray]:

@@ -43,7 +43,6 @@ from softnerf.data.dataset import transforms_fingerprint
 from softnerf.data.labelled import configs_with_meshes, labelled_points
 from softnerf.model.losses import psnr
 from softnerf.model.methods import RayOptions
-from softnerf.model.methods.trbst import calibrate_level_on_masks
 from softnerf.model.selfmodel import SelfModel
 from softnerf.render.rays import pixel_rays
 from softnerf.train.samplers import ErrorGuidedPixelSampler, SilhouetteBoxSampler, UniformPixelSampler
@@ -620,7 +619,7 @@ def finish_run(trainer: Trainer, dataset: Any) -> SelfModel:
     model, out = trainer.model, trainer.out
     summary = training_summary(trainer)
     model.meta["train_error"] = summary
-    mask_level = calibrate_level_on_masks(model, dataset)  # None unless the method's level is from masks
+    mask_level = model.calibrate_on_training_masks(dataset)  # None unless the method's level is from masks
     if mask_level is not None:
         model.meta["occupancy_level"] = mask_level
         print(

@@ -127,6 +127,11 @@ class SelfModelNet(nn.Module):
         """Choose the surface level from the field's `values` at labelled points; None when fixed."""
         return None
 
+    def calibrate_on_training_masks(self, model: Any, dataset: Any) -> dict[str, Any] | None:
+        """`SelfModel.calibrate_on_training_masks` for this method (`model`: the SelfModel holding this net);
+        None where the level is not taken from the training masks."""
+        return None
+
     def calibration_values(self, samples: LabelledPoints, sdf: Any) -> np.ndarray:
         """The values `calibrate_surface` scores, from `sdf(points, cables)` at the labelled points."""
         raise NotImplementedError

@@ -224,6 +224,9 @@ class TRBST(SelfModelNet):
         """Whether the level is chosen on the training masks (`calibrate_level_on_masks`)."""
         return self.cfg.trbst.level_from == "masks"
 
+    def calibrate_on_training_masks(self, model: Any, dataset: Any) -> dict[str, Any] | None:
+        return calibrate_level_on_masks(model, dataset) if self.calibrates_on_masks else None
+
     @property
     def surface_level(self) -> float:
         return float(self.cfg.trbst.occupancy_threshold)
