@@ -348,7 +348,7 @@ def idle_cores() -> int:
         busy = round(os.getloadavg()[0])
     except (AttributeError, OSError):
         busy = 0
-    return max(1, min(cores, cores - busy))
+    return max(1, cores - busy)
 
 
 def setup_cpu(threads: int = 0) -> None:

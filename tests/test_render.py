@@ -104,13 +104,14 @@ def test_box_near_far():
 def test_clearance_bounds_the_distance_of_a_ray_to_a_sphere():
     """A ray passing a unit sphere's centre at distance d (exact SDF |x| - 1): the bound from the samples
     never exceeds the true closest approach d - 1, and is within half a section of it."""
-    from softnerf.render.neus import clearance, uniform_samples
+    from softnerf.render.neus import clearance, sdf_at, uniform_distances
 
     d = torch.tensor([1.05, 1.3, 2.0, 0.5])  # the last ray enters the sphere
     rays_o = torch.stack([torch.full_like(d, -3.0), d, torch.zeros_like(d)], dim=-1)
     rays_d = torch.tensor([[1.0, 0.0, 0.0]]).expand(4, 3)
     near, far = torch.zeros(4), torch.full((4,), 6.0)
-    z, sdf = uniform_samples(lambda x, i: x.norm(dim=-1) - 1.0, rays_o, rays_d, near, far, 25)
+    z = uniform_distances(near, far, 25)
+    sdf = sdf_at(lambda x, i: x.norm(dim=-1) - 1.0, rays_o, rays_d, z)
     bound = clearance(z, sdf)
     section = 6.0 / 24
     assert torch.all(bound <= d - 1.0 + 1e-6)

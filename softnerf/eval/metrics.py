@@ -151,11 +151,18 @@ def _ratio_metrics(d_pred_to_gt: np.ndarray, d_gt_to_pred: np.ndarray) -> dict[s
     return {k: out[k] for k in MESH_KEYS}
 
 
-def point_metrics(pred_points: np.ndarray, gt_points: np.ndarray) -> dict[str, float]:
-    """The `MESH_KEYS` metrics from two point clouds in metres (see the module docstring); cm, mm and %."""
-    return _ratio_metrics(
-        nearest_distances(gt_points, pred_points), nearest_distances(pred_points, gt_points)
-    )
+def point_metrics(
+    pred_points: np.ndarray, gt_points: np.ndarray, shape: bool = False, gt_body: Body | None = None
+) -> dict[str, float]:
+    """The `MESH_KEYS` metrics from two point clouds in metres (see the module docstring); cm, mm and %.
+    With `shape`, also the `SHAPE_KEYS` (`shape_metrics`, with `gt_body` if already fitted), sharing the
+    nearest-point distances."""
+    d_pred_to_gt = nearest_distances(gt_points, pred_points)
+    d_gt_to_pred = nearest_distances(pred_points, gt_points)
+    out = _ratio_metrics(d_pred_to_gt, d_gt_to_pred)
+    if shape:
+        out.update(shape_metrics(pred_points, gt_points, d_gt_to_pred=d_gt_to_pred, gt_body=gt_body))
+    return out
 
 
 def shape_metrics(
@@ -236,14 +243,7 @@ def mesh_metrics(
         log.warning("mesh_metrics: predicted mesh is empty or degenerate (%d faces); distances inf", n_faces)
         failed = failed_mesh_metrics()
         return failed if shape else {k: failed[k] for k in MESH_KEYS}
-    pred_points = sample_surface(pred, n_points, seed)
-    gt_points = sample_surface(gt, n_points, seed + 1)
-    d_pred_to_gt = nearest_distances(gt_points, pred_points)
-    d_gt_to_pred = nearest_distances(pred_points, gt_points)
-    out = _ratio_metrics(d_pred_to_gt, d_gt_to_pred)
-    if shape:
-        out.update(shape_metrics(pred_points, gt_points, d_gt_to_pred=d_gt_to_pred))
-    return out
+    return point_metrics(sample_surface(pred, n_points, seed), sample_surface(gt, n_points, seed + 1), shape)
 
 
 def mask_metrics(pred: np.ndarray, gt: np.ndarray) -> dict[str, float]:

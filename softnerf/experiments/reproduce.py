@@ -75,7 +75,6 @@ from softnerf.eval.metrics import (
     mean_metrics,
     point_metrics,
     sample_surface,
-    shape_metrics,
 )
 from softnerf.eval.plots import figure_camera, plot_shapes
 from softnerf.eval.report import SOURCE_ROOT, command_line, git_state, machine_info
@@ -340,11 +339,9 @@ class CurveRecorder:
                 failed += 1
             else:
                 pred_points = sample_surface(pred, self.n_points, seed=0)
-                gt_points = self.gt_points[c]
-                per_config[str(c)] = {
-                    **point_metrics(pred_points, gt_points),
-                    **shape_metrics(pred_points, gt_points, gt_body=self.gt_bodies[c]),
-                }
+                per_config[str(c)] = point_metrics(
+                    pred_points, self.gt_points[c], shape=True, gt_body=self.gt_bodies[c]
+                )
         return mean_metrics(per_config), failed
 
     def calibrate(self, model: Any) -> dict[str, Any] | None:

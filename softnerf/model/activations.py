@@ -53,13 +53,10 @@ class SoftplusBackward(torch.autograd.Function):
 
 def fused_applies(x: torch.Tensor) -> bool:
     """Whether the fused loops take this tensor (a built kernel, float32, CPU, contiguous)."""
-    return (
-        x.device.type == "cpu"
-        and x.dtype == torch.float32
-        and x.is_contiguous()
-        and hash_kernel.kernel_mode() != "off"
-        and hash_kernel.available(required=hash_kernel.kernel_mode() == "on")
-    )
+    if x.device.type != "cpu" or x.dtype != torch.float32 or not x.is_contiguous():
+        return False
+    mode = hash_kernel.kernel_mode()
+    return mode != "off" and hash_kernel.available(required=mode == "on")
 
 
 class Softplus(nn.Softplus):

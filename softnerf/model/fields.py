@@ -199,11 +199,9 @@ class KinematicSDFField(nn.Module):
         w_kin = first.weight[:, n_xyz + n_grid :]
         n_kin = self.cfg.kinematic_features
         shared = f_k.shape[0] == 1 or f_k.stride(0) == 0
-        shared_bias = None
+        shared_bias = None  # W_k F_k + b, when all points share F_k
         if shared and self.cfg.kinematic_concat:
             shared_bias = torch.addmm(first.bias, f_k[:1, :n_kin], w_kin.t())
-        elif shared:
-            shared_bias = first.bias[None]
         sdf = torch.empty(x.shape[0], device=x.device, dtype=x.dtype)
         feats = torch.empty(x.shape[0], rest[-1].out_features - 1, device=x.device, dtype=x.dtype)
         for i in range(0, x.shape[0], INFERENCE_ROWS):

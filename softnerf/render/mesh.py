@@ -227,11 +227,13 @@ def sample_grid(
             grid = ndimage.binary_dilation(grid, structure=np.ones((3, 3, 3), dtype=bool))
             hit = grid[tuple(blocks.T)]
         sign = np.where(cmax > 0, big, -big).astype(np.float32)
-        if first and hit.any():  # every sign change lies in the box of the refined coarse blocks
-            surface_box = np.stack([edges[blocks[hit].min(0)], edges[blocks[hit].max(0) + 1] + 1])
-        elif first:
-            surface_box = np.zeros((2, 3), dtype=int)
         if first:
+            # every sign change lies in the box of the refined coarse blocks
+            surface_box = (
+                np.stack([edges[blocks[hit].min(0)], edges[blocks[hit].max(0) + 1] + 1])
+                if hit.any()
+                else np.zeros((2, 3), dtype=int)
+            )
             counts = np.diff(edges)
             counts[-1] += 1
             per_block = np.zeros((nb,) * 3, dtype=np.float32)

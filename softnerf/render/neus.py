@@ -131,7 +131,8 @@ def _sdf_along(sdf_fn: SDFFn, rays_o: torch.Tensor, rays_d: torch.Tensor):
     return sdf_at
 
 
-def _uniform(near: torch.Tensor, far: torch.Tensor, n: int) -> torch.Tensor:
+def uniform_distances(near: torch.Tensor, far: torch.Tensor, n: int) -> torch.Tensor:
+    """n evenly spaced distances (R, n) from near to far, both included."""
     t = torch.linspace(0.0, 1.0, n, device=near.device)
     return near[:, None] + (far - near)[:, None] * t[None, :]
 
@@ -152,7 +153,7 @@ def sample_along_rays(
     `n_uniform_render` of them (evenly strided; None = all, as in NeuS) plus all importance samples, so a
     dense, cheap search does not make the expensive differentiable pass longer."""
     R, n = rays_o.shape[0], cfg.n_uniform
-    z = _uniform(near, far, n)
+    z = uniform_distances(near, far, n)
     if training and cfg.perturb:
         step = (far - near)[:, None] / (n - 1)
         z = z + (torch.rand(R, n, device=rays_o.device) - 0.5) * step
@@ -170,21 +171,12 @@ def sample_along_rays(
     return torch.sort(torch.cat([z_uniform, *new], dim=-1), dim=-1).values
 
 
-@torch.no_grad()
-def uniform_samples(
-    sdf_fn: SDFFn | None, rays_o: Tensor, rays_d: Tensor, near: Tensor, far: Tensor, n: int
-) -> tuple[Tensor, Tensor | None]:
-    """Inference: n evenly spaced distances in [near, far] (R, n) and the SDF at each (None without
-    `sdf_fn`)."""
-    z = _uniform(near, far, n)
-    return z, (None if sdf_fn is None else sdf_at(sdf_fn, rays_o, rays_d, z))
-
-
 def sdf_at(sdf_fn: SDFFn, rays_o: Tensor, rays_d: Tensor, z: Tensor) -> Tensor:
     """The SDF (R, k) at distances z (R, k) along the rays."""
     return _sdf_along(sdf_fn, rays_o, rays_d)(z)
 
 
+@torch.no_grad()
 def search_samples(
     sdf_fn: SDFFn,
     rays_o: Tensor,
@@ -197,10 +189,11 @@ def search_samples(
     """Inference: the Q uniform distances plus the Q importance distances of the NeuS steps (as
     `sample_along_rays` without jitter), all kept and sorted, with the SDF at each. Every value the
     search computes is used, so a render needs no second pass over the samples. `uniform`: the
-    `uniform_samples` of these rays, when already computed."""
-    z, sdf = (
-        uniform if uniform is not None else uniform_samples(sdf_fn, rays_o, rays_d, near, far, cfg.n_uniform)
-    )
+    uniform distances of these rays (`uniform_distances`) and the SDF at them, when already computed."""
+    if uniform is None:
+        z = uniform_distances(near, far, cfg.n_uniform)
+        uniform = z, sdf_at(sdf_fn, rays_o, rays_d, z)
+    z, sdf = uniform
     z, sdf, _ = _hierarchical_steps(
         _sdf_along(sdf_fn, rays_o, rays_d), rays_o, rays_d, z, cfg, deterministic=True, last_sdf=True, sdf=sdf
     )

@@ -21,7 +21,7 @@ from softnerf.render.neus import (
     sdf_at,
     search_samples,
     section_weights,
-    uniform_samples,
+    uniform_distances,
 )
 from softnerf.render.rays import box_near_far
 
@@ -140,29 +140,30 @@ class SoftNeRF(SelfModelNet):
             n = cfg.n_uniform
             reach = LIPSCHITZ * 8.0 / inv_s
 
-            def field_at(z: Tensor, columns: Tensor) -> Tensor:  # the SDF at z[:, columns] of `rays`
-                fn = lambda x, i: field.sdf(x, fk_of(rays[i]))  # noqa: E731
-                return sdf_at(fn, o[rays], rays_d[rays], z[:, columns])
+            def sdf_of(rays: Tensor):  # the field along these rays: (points, ray index) -> SDF
+                return lambda x, i: field.sdf(x, fk_of(rays[i]))
+
+            def field_at(rays: Tensor, z: Tensor, columns: Tensor) -> Tensor:  # the SDF at z[:, columns]
+                return sdf_at(sdf_of(rays), o[rays], rays_d[rays], z[:, columns])
 
             # Every `stride`-th uniform sample first: the rays it keeps clear of the surface are done.
             stride = next(k for k in (4, 3, 2, 1) if (n - 1) % k == 0)
-            z = uniform_samples(None, o[rays], rays_d[rays], near[rays], far[rays], n)[0]
+            z = uniform_distances(near[rays], far[rays], n)
             coarse = torch.zeros(n, dtype=torch.bool, device=o.device)
             coarse[::stride] = True
             sdf = torch.empty_like(z)
-            sdf[:, coarse] = field_at(z, coarse)
+            sdf[:, coarse] = field_at(rays, z, coarse)
             close = clearance(z[:, coarse], sdf[:, coarse]) < reach
             composite(rays[~close], z[~close][:, coarse], sdf[~close][:, coarse])
             rays, z, sdf = rays[close], z[close], sdf[close]
             if rays.numel() and stride > 1:  # the other uniform samples of the rest
-                sdf[:, ~coarse] = field_at(z, ~coarse)
+                sdf[:, ~coarse] = field_at(rays, z, ~coarse)
                 close = clearance(z, sdf) < reach
                 composite(rays[~close], z[~close], sdf[~close])
                 rays, z, sdf = rays[close], z[close], sdf[close]
             if rays.numel():  # the NeuS importance steps where the surface may be
-                fn = lambda x, i: field.sdf(x, fk_of(rays[i]))  # noqa: E731
                 z, sdf = search_samples(
-                    fn, o[rays], rays_d[rays], near[rays], far[rays], cfg, uniform=(z, sdf)
+                    sdf_of(rays), o[rays], rays_d[rays], near[rays], far[rays], cfg, uniform=(z, sdf)
                 )
                 composite(rays, z, sdf)
         out = {"mask": mask, "depth": depth}
