@@ -6,7 +6,8 @@
 Rows (each a config made from the `fast` preset, trained with `--iters` and its schedule scaled):
 - `fast`: the preset as it is at this commit;
 - `paper_field`: the `fast` preset as it was before the precision levers (a2fa80f): no silhouette-box
-  rays, the NeuS sharpness at the MLP rate; the paper's field (F_k concatenated) in both.
+  rays, the NeuS sharpness at the MLP rate; the paper's field (F_k concatenated) in both;
+- `config_error`: `fast` with half of each step's images drawn by their configuration's mask error.
 
 Each row trains in its own process (`softnerf train`, one thread unless `--threads`), then
 `softnerf eval` meshes every test configuration at `--resolution`^3 and scores it
@@ -32,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 ROWS = {
     "fast": [],
     "paper_field": ["--train.box-rays", "0", "--train.lr-variance", "None"],
+    "config_error": ["--train.config-error-share", "0.5"],
 }  # fmt: skip
 # (metric key, statistic, label, goal, direction) of the goal table
 GOALS = [

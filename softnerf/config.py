@@ -272,6 +272,10 @@ class TrainConfig:
     # by box_margin times its size); the rest of the uniform rays still cover the whole frame
     box_rays: int = 0
     box_margin: float = 0.1
+    # ours, 0 in the paper's preset: the share of each step's images drawn by their configuration's
+    # running mask error (train.samplers.ConfigErrorSampler), with that mean's weight for a new image
+    config_error_share: float = 0.0
+    config_error_rate: float = 0.1
     # TRBST's released trainer (train.py): uniform rays from the image's centre half in the first
     # iterations (0: never), and Adam's second-moment decay (ours 0.99, PyTorch's and theirs 0.999)
     center_crop_iters: int = 0
@@ -303,6 +307,8 @@ class TrainConfig:
                          f"an integer in 0..rays_per_image - n_error_rays "
                          f"({self.rays_per_image - self.n_error_rays})"),
             "box_margin": (_non_negative, "a number >= 0"),
+            "config_error_share": (lambda v: _non_negative(v) and v <= 1, "a number in [0, 1]"),
+            "config_error_rate": (lambda v: _positive(v) and v <= 1, "a number in (0, 1]"),
             "center_crop_iters": (_at_least(0), "an integer >= 0"),
             "adam_beta2": (lambda v: isinstance(v, int | float) and 0 <= v < 1, "a number in [0, 1)"),
         })  # fmt: skip

@@ -221,3 +221,43 @@ def test_box_rays_leave_uniform_rays_over_the_whole_frame(tiny_data):
     with pytest.raises(ValueError, match="train.box_rays"):
         cfg.train.box_rays = cfg.train.rays_per_image
         cfg.train.__post_init__()
+
+
+def test_config_error_sampler_draws_configurations_by_their_running_error():
+    from softnerf.train.samplers import ConfigErrorSampler
+
+    configs = torch.tensor([7, 7, 7, 3, 3, 9])  # three configurations, 3 / 2 / 1 images
+    sampler = ConfigErrorSampler(configs, rate=0.5)
+    assert torch.equal(sampler.config_ids, torch.tensor([3, 7, 9]))
+    # one step: image 0 (config 7) rays all wrong, image 3 (config 3) half, image 5 (config 9) right
+    sampler.update(torch.tensor([0, 0, 3, 3, 5, 5]), torch.tensor([1.0, 1.0, 0.0, 1.0, 0.0, 0.0]))
+    torch.testing.assert_close(sampler.error, torch.tensor([0.75, 1.0, 0.5]))  # 1 + 0.5 * (err - 1)
+    sampler.update(torch.tensor([5, 5]), torch.tensor([0.0, 0.0]))
+    torch.testing.assert_close(sampler.error[2], torch.tensor(0.25))
+    # draws: configurations in proportion 0.75 : 1 : 0.25, each of a configuration's images alike
+    ids = sampler.sample(20_000, torch.Generator().manual_seed(0))
+    per_config = torch.bincount(sampler.config_of_image[ids], minlength=3).float() / len(ids)
+    torch.testing.assert_close(per_config, torch.tensor([0.375, 0.5, 0.125]), atol=0.015, rtol=0)
+    per_image = torch.bincount(ids, minlength=6).float()
+    share = per_image[:3] / per_image[:3].sum()
+    torch.testing.assert_close(share, torch.full((3,), 1 / 3), atol=0.02, rtol=0)
+
+
+def test_config_error_share_draws_part_of_each_step_by_error_and_resumes_it(tiny_data):
+    cfg = _cfg(iters=4)
+    cfg.train.images_per_iter = 4
+    cfg.train.config_error_share = 0.5
+    trainer = Trainer(cfg, load_dataset(tiny_data), device="cpu", progress=False)
+    drawn = []
+    orig = trainer.config_sampler.sample
+    trainer.config_sampler.sample = lambda n, g: drawn.append(n) or orig(n, g)
+    trainer.train()
+    assert drawn == [2] * 4
+    assert (trainer.config_sampler.error < 1).any()  # the steps were folded in
+    state = trainer.state()
+    fresh = Trainer(cfg, load_dataset(tiny_data), device="cpu", progress=False)
+    fresh.load_state(state)
+    torch.testing.assert_close(fresh.config_sampler.error, trainer.config_sampler.error)
+    with pytest.raises(ValueError, match="train.config_error_share"):
+        cfg.train.config_error_share = 1.5
+        cfg.train.__post_init__()

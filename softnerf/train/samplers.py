@@ -121,3 +121,48 @@ class ErrorGuidedPixelSampler:
     def load_state_dict(self, state: dict) -> None:
         self.error_maps.copy_(state["error_maps"])
         self.updated_at.copy_(state["updated_at"])
+
+
+class ConfigErrorSampler:
+    """Which images a step trains on (ours; the paper draws them uniformly). Each configuration keeps a
+    running mean of the mask error of its rays in the steps that drew it, |M_render - M| averaged over
+    an image's rays, with weight `rate` for each new image. A share of each step's images is drawn by
+    that error: a configuration with probability proportional to it, then one of its images uniformly.
+    The rest are drawn uniformly over all images, so every configuration keeps being seen.
+
+    The error is a configuration's, not an image's: with ~100 configurations x ~60 views and 8 images
+    a step, an image is drawn a few times in a `fast` training, a configuration a few hundred times.
+    Configurations not drawn yet keep the initial value 1 (the largest a mask error can be), so they are
+    drawn first."""
+
+    def __init__(self, configs: torch.Tensor, rate: float = 0.1):
+        self.configs = configs.long()  # (n_images,) configuration id of each image
+        ids, self.config_of_image = torch.unique(self.configs, return_inverse=True)
+        self.config_ids = ids
+        self.images_of = [torch.nonzero(self.config_of_image == k)[:, 0] for k in range(len(ids))]
+        self.error = torch.ones(len(ids))  # per configuration, in the order of config_ids
+        self.rate = rate
+
+    def update(self, image_ids: torch.Tensor, ray_errors: torch.Tensor) -> None:
+        """Fold in one step: `ray_errors` (R,) with `image_ids` (R,) the image of each ray."""
+        images, inverse = torch.unique(image_ids.cpu(), return_inverse=True)
+        per_image = torch.zeros(len(images)).index_add_(0, inverse, ray_errors.detach().float().cpu())
+        per_image /= torch.bincount(inverse, minlength=len(images)).clamp(min=1)
+        for image, err in zip(images.tolist(), per_image.tolist(), strict=True):
+            k = int(self.config_of_image[image])
+            self.error[k] += self.rate * (err - self.error[k])
+
+    def sample(self, n: int, generator: torch.Generator) -> torch.Tensor:
+        """n image ids: configurations drawn by their error, then an image of each uniformly."""
+        configs = torch.multinomial(self.error.clamp(min=1e-6), n, replacement=True, generator=generator)
+        out = []
+        for k in configs.tolist():
+            images = self.images_of[k]
+            out.append(images[torch.randint(0, len(images), (1,), generator=generator)])
+        return torch.cat(out)
+
+    def state_dict(self) -> dict:
+        return {"error": self.error.clone()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.error.copy_(state["error"])

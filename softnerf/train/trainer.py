@@ -6,6 +6,8 @@ Schedule (all in `TrainConfig`):
   maps refreshed longest ago (never-rendered first; 0 = all of them) are rendered at 1/N resolution
   (error_downsample = N); a map not rendered yet is uniform. Each image's rays are `n_error_rays`
   drawn from its error-map PDF plus `rays_per_image - n_error_rays` drawn uniformly (64 + 192 in the paper);
+- `config_error_share` of each step's images (ours; 0 in the paper) are drawn by their configuration's
+  running mask error (`ConfigErrorSampler`), the rest uniformly;
 - hash levels switched on coarse to fine: start_levels, one more every level_every iterations;
 - Adam, linear warm-up then cosine decay of the learning rates; NeuS cos-annealing over cos_anneal_iters.
 
@@ -45,7 +47,12 @@ from softnerf.model.losses import psnr
 from softnerf.model.methods import RayOptions
 from softnerf.model.selfmodel import SelfModel
 from softnerf.render.rays import pixel_rays
-from softnerf.train.samplers import ErrorGuidedPixelSampler, SilhouetteBoxSampler, UniformPixelSampler
+from softnerf.train.samplers import (
+    ConfigErrorSampler,
+    ErrorGuidedPixelSampler,
+    SilhouetteBoxSampler,
+    UniformPixelSampler,
+)
 from softnerf.train.tensorboard_log import TensorBoardLog, summary_writer_class
 from softnerf.utils import (
     atomic_write,
@@ -104,6 +111,7 @@ class TrainImages:
             [[f.camera.fx, f.camera.fy, f.camera.cx, f.camera.cy] for f in frames], dtype=torch.float32
         )
         self.cable_lengths = torch.tensor(np.stack([f.cable_lengths for f in frames]), dtype=torch.float32)
+        self.configs = torch.tensor([f.config for f in frames], dtype=torch.long)
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -162,6 +170,11 @@ class Trainer:
             self.tcfg.error_downsample,
             self.tcfg.error_floor,
         )
+        self.config_sampler = (
+            ConfigErrorSampler(self.data.configs, self.tcfg.config_error_rate)
+            if self.tcfg.config_error_share > 0
+            else None
+        )
         named = list(self.net.named_parameters())
         grid_params = [p for n, p in named if "hash_grid" in n]
         variance = [p for n, p in named if n == "field.variance" and self.tcfg.lr_variance is not None]
@@ -208,7 +221,11 @@ class Trainer:
     # -- the training step -----------------------------------------------------------------------
     def sample_batch(self, it: int) -> dict[str, torch.Tensor]:
         t = self.tcfg
-        image_ids = torch.randint(0, len(self.data), (t.images_per_iter,), generator=self.generator)
+        n_chosen = round(t.config_error_share * t.images_per_iter) if self.config_sampler is not None else 0
+        n_uniform_images = t.images_per_iter - n_chosen
+        image_ids = torch.randint(0, len(self.data), (n_uniform_images,), generator=self.generator)
+        if n_chosen:
+            image_ids = torch.cat([self.config_sampler.sample(n_chosen, self.generator), image_ids])
         parts, n_uniform = [], t.rays_per_image
         if self.use_error_guide(it):
             parts.append(self.error_sampler.sample(image_ids, t.n_error_rays, self.generator))
@@ -230,6 +247,7 @@ class Trainer:
             "rgb": (self.data.rgb[img, row, col].float() / 255.0).to(dev),
             "mask": self.data.mask[img, row, col].float().to(dev),
             "cables": self.data.cable_lengths[img].to(dev),
+            "image": img,  # on the host: which image each ray is from
         }
 
     def step(self) -> StepStats:
@@ -252,10 +270,13 @@ class Trainer:
         self.optimizer.step()
         self.iteration += 1
         with torch.no_grad():
+            ray_error = (out.mask.clamp(0, 1) - batch["mask"]).abs()
+            if self.config_sampler is not None:
+                self.config_sampler.update(batch["image"], ray_error)
             term = {k: float(terms[k][1]) if k in terms else 0.0 for k in ("color", "eikonal", "mask")}
             return StepStats(
                 loss=float(loss), **term, psnr=psnr(out.rgb.clamp(0, 1), batch["rgb"]),
-                mask_error=float((out.mask.clamp(0, 1) - batch["mask"]).abs().mean()),
+                mask_error=float(ray_error.mean()),
             )  # fmt: skip
 
     # -- error maps (Sec. II-C) ------------------------------------------------------------------
@@ -306,6 +327,7 @@ class Trainer:
             "generator": self.generator.get_state(),
             "torch_rng": torch.get_rng_state(),
             "error_sampler": self.error_sampler.state_dict(),
+            **({"config_sampler": self.config_sampler.state_dict()} if self.config_sampler else {}),
         }
 
     def save_checkpoint(self) -> None:
@@ -338,6 +360,8 @@ class Trainer:
         self.generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
         self.error_sampler.load_state_dict(state["error_sampler"])
+        if self.config_sampler is not None and "config_sampler" in state:
+            self.config_sampler.load_state_dict(state["config_sampler"])
 
     # -- the loop --------------------------------------------------------------------------------
     def train(self, iters: int | None = None) -> SelfModel:
