@@ -361,12 +361,20 @@ def test_detection_flags_the_damaged_robot_not_fresh_intact_data(trunk_data):
     assert damaged.frames == 24 and damaged.configs == 6
     assert "DAMAGE DETECTED" in damaged.summary() and "no damage" in fresh.summary()
     json.dumps(damaged.to_dict())  # strict JSON
-    # the stored-reference path: a number kept in model.meta by store_reference
-    err = dmg.reference_error(model, trunk_data["intact"], views=4)
+    # the stand-in's own error is all excess (a too thick body), and the lost discs add excess: the
+    # excess part carries the verdict; the missing part's reference is its floor (a quarter of the sum)
+    assert damaged.reference_parts[1] < 1e-9
+    assert damaged.ratio == damaged.excess_ratio > 1.8 > damaged.missing_ratio
+    # the stored-reference path: the parts kept in model.meta by store_reference
+    err = dmg.reference_error(model, trunk_data["intact"], views=4, parts=True)
+    assert sum(err) == pytest.approx(damaged.reference_error)
     dmg.store_reference(model, err, data=trunk_data["intact"].root)
     again = dmg.detect(model, trunk_data["damaged"], views=4)
-    assert again.reference_source == "model.meta" and again.reference_error == pytest.approx(err)
+    assert again.reference_source == "model.meta" and again.reference_error == pytest.approx(sum(err))
     assert again.ratio == pytest.approx(damaged.ratio)
+    # a reference known only as a sum: the ratio of the sums
+    summed = dmg.detect(model, trunk_data["damaged"], reference=sum(err), views=4)
+    assert summed.excess_ratio is None and summed.ratio == pytest.approx(summed.new_error / sum(err))
 
 
 def test_detection_reference_errors(trunk_data):

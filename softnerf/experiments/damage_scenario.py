@@ -20,6 +20,7 @@ from softnerf.tasks.commands import check_run, run_dataset
 from softnerf.tasks.damage import (
     DEFAULT_THRESHOLD,
     detect,
+    heldout_split,
     model_downsample,
     recover,
     reference_error,
@@ -91,14 +92,18 @@ def run_scenario(
     fresh = simulated_like(intact, out / "data_fresh", 0, seed, sizes, progress)
     damaged = simulated_like(intact, out / "data_damaged", damage, seed, sizes, progress)
 
-    ref = reference_error(model, intact, "train", views, max_configs, "point", downsample, "range", progress)
+    ref_split = heldout_split(intact)
+    ref_parts = reference_error(
+        model, intact, ref_split, views, max_configs, "point", downsample, "range", progress, parts=True
+    )
+    ref = sum(ref_parts)
     kw: dict[str, Any] = dict(
         threshold=threshold, views=views, max_configs=max_configs, downsample=downsample, progress=progress
     )
-    det_fresh = detect(model, fresh, reference=ref, mesh_configs=0, **kw)
-    det_damaged = detect(model, damaged, reference=ref, mesh_configs=0, **kw)
+    det_fresh = detect(model, fresh, reference=ref_parts, mesh_configs=0, **kw)
+    det_damaged = detect(model, damaged, reference=ref_parts, mesh_configs=0, **kw)
     for d in (det_fresh, det_damaged):
-        d.reference_source = f"computed: {intact.root} (train)"
+        d.reference_source = f"computed: {intact.root} ({ref_split})"
     block: dict[str, Any] = {}
     stored = stored_reference(model, "block")
     if stored is not None:
@@ -123,7 +128,7 @@ def run_scenario(
     )  # fmt: skip
     recovered = rec.model
     det_after = detect(
-        recovered, damaged, reference=None, threshold=threshold, views=views, max_configs=max_configs,
+        recovered, damaged, reference=ref_parts, threshold=threshold, views=views, max_configs=max_configs,
         split="test", downsample=downsample, mesh_configs=0, progress=progress,
     )  # fmt: skip
     shape_after = shape_metrics(recovered, damaged, shape_ids, mesh_resolution) if shape_ids else {}
@@ -136,6 +141,8 @@ def run_scenario(
         "measure": "point",
         "downsample": downsample,
         "reference_error": ref,
+        "reference_parts": {"excess": ref_parts[0], "missing": ref_parts[1]},
+        "reference_split": ref_split,
         "fresh": det_fresh.to_dict(),
         "damaged": det_damaged.to_dict(),
         "fresh_flagged": det_fresh.damaged,
@@ -162,23 +169,31 @@ def scenario_markdown(r: dict[str, Any]) -> str:
     def f(v: Any, fmt: str = "{:.5f}") -> str:
         return "-" if v is None else fmt.format(v)
 
+    def parts(d: dict[str, Any]) -> str:
+        return f"{f(d.get('excess_ratio'), '{:.2f}')} | {f(d.get('missing_ratio'), '{:.2f}')}"
+
     n = "auto (about 25 x 25 points per image)" if r["downsample"] is None else r["downsample"]
+    rp = r.get("reference_parts") or {}
     lines = [
         f"# Damage scenario: {r['damage']} terminal discs removed",
         "",
         f"Model: `{r['run']}`; intact data: `{r['intact_data']}`.",
-        f"Point measure, N = {n}. Reference (the model's error on its intact training views): "
-        f"{f(r['reference_error'])}. Threshold on the ratio: {r['threshold']:.2f}.",
+        f"Point measure, N = {n}. Reference: the model's error on the intact data's "
+        f"{'held-out configurations' if r.get('reference_split') == 'test' else 'training views'}, "
+        f"{f(r['reference_error'])} (excess {f(rp.get('excess'))}, missing {f(rp.get('missing'))}). "
+        f"Damage is declared when the larger of the two parts' ratios exceeds {r['threshold']:.2f}.",
         "",
-        "| data | mask MSE | ratio | flagged | margin |",
-        "|---|---|---|---|---|",
-        f"| fresh intact | {f(r['fresh']['new_error'])} | {f(r['fresh']['ratio'], '{:.2f}')} | "
-        f"{r['fresh_flagged']} | {f(r['margin_fresh'], '{:.2f}')} (threshold / ratio) |",
-        f"| damaged | {f(r['damaged']['new_error'])} | {f(r['damaged']['ratio'], '{:.2f}')} | "
-        f"{r['damaged_flagged']} | {f(r['margin_damaged'], '{:.2f}')} (ratio / threshold) |",
-        "| damaged, after recovery (held out, vs its new own error) | "
-        f"{f(r['after_recovery']['new_error'])} | {f(r['after_recovery']['ratio'], '{:.2f}')} | "
-        f"{r['after_recovery']['damaged']} | |",
+        "| data | mask MSE | excess ratio | missing ratio | ratio | flagged | margin |",
+        "|---|---|---|---|---|---|---|",
+        f"| fresh intact | {f(r['fresh']['new_error'])} | {parts(r['fresh'])} | "
+        f"{f(r['fresh']['ratio'], '{:.2f}')} | {r['fresh_flagged']} | "
+        f"{f(r['margin_fresh'], '{:.2f}')} (threshold / ratio) |",
+        f"| damaged | {f(r['damaged']['new_error'])} | {parts(r['damaged'])} | "
+        f"{f(r['damaged']['ratio'], '{:.2f}')} | {r['damaged_flagged']} | "
+        f"{f(r['margin_damaged'], '{:.2f}')} (ratio / threshold) |",
+        "| damaged, after recovery (held out) | "
+        f"{f(r['after_recovery']['new_error'])} | {parts(r['after_recovery'])} | "
+        f"{f(r['after_recovery']['ratio'], '{:.2f}')} | {r['after_recovery']['damaged']} | |",
     ]
     b = r.get("block_measure") or {}
     if b:

@@ -854,7 +854,7 @@ class ViewerApp:
             mesh_configs=0,
         )  # fmt: skip
         if source == "the run's dataset":
-            self._reference = report.reference_error
+            self._reference = report.reference_parts or report.reference_error
         frames = select_frames(data, None, s.damage_views, s.damage_configs)  # the frames `detect` used
         errors = mask_errors(cached, data, frames)
         per_frame, seen = [], {c: 0 for c in errors}

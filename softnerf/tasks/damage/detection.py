@@ -1,19 +1,25 @@
 """Damage detection (Sec. III-C of the paper): does the robot still look as the self-model predicts?
 
 The model's mask error on new observations (`softnerf.tasks.damage.measure`) is compared with its own
-error on its original data, by the same measure:
+error, by the same measure, on the motions of its original data that it was not fitted to (the
+dataset's held-out configurations; its training views where there are none). New data of the intact
+robot are such motions too, so their ratio is about 1 whatever the model's generalisation gap; against
+the training views' error it would be the gap itself (1.8 for our `fast` model: docs/results/damage).
 
-    ratio = new error / reference error;   damaged  <=>  ratio > threshold (default 1.5)
+The statistic is two-sided. An image's error has two parts (`measure`): the *excess*, body predicted
+where none is seen (a lost part), and the *missing*, body seen where none is predicted (a part bent or
+added). Each is divided by the reference's same part:
 
-The threshold lies between the ratios measured on fresh data of the intact robot and on a damaged one
-(docs/results/damage). A model's error on new motions also exceeds its training error by its
-generalisation gap, which must stay well below the threshold; and a model whose own error is much larger
-than what a lost part of the body adds cannot see the damage. Detection needs masks only (a real robot
-has no ground-truth meshes); where the new data holds meshes, the 3D metrics are reported too.
+    ratio = max(excess / excess_ref, missing / missing_ref);   damaged  <=>  ratio > threshold (1.5)
 
-The reference is computed on request on the original dataset (its train split: what the model was
-fitted to), given as a number, or read from `model.meta` (`store_reference`; for "block", the error
-stored at the end of training).
+A model's own errors are mostly of one kind (ours is short at strong bends: missing), and a loss of body
+adds the other, which the sum of both would bury. Each part's reference is taken as at least
+`PART_FLOOR` of the whole reference, so that a kind of error the model hardly makes on its own data
+cannot make a verdict out of noise. Where only the sum of the reference is known (a
+number, or the block error stored at the end of training), the ratio is of the sums.
+
+Detection needs masks only (a real robot has no ground-truth meshes); where the new data holds meshes,
+the 3D metrics are reported too.
 """
 
 from __future__ import annotations
@@ -30,16 +36,19 @@ from softnerf.tasks.damage.measure import (
     CommandMapping,
     Measure,
     check_measure,
+    heldout_split,
     mask_errors,
     mean_error,
     reference_error,
     select_frames,
     shape_metrics,
     stored_reference,
+    stored_reference_parts,
 )
 from softnerf.utils import json_ready
 
 DEFAULT_THRESHOLD = 1.5
+PART_FLOOR = 0.25  # a part's reference is at least this share of the reference's sum
 
 
 @dataclass
@@ -50,7 +59,8 @@ class DetectionReport:
         damaged: the verdict, ratio > threshold.
         new_error: mean mask MSE of the model on the new observations.
         reference_error: the model's own error on its original data, by the same measure.
-        ratio: new_error / reference_error.
+        ratio: the statistic: max(excess_ratio, missing_ratio), or new_error / reference_error where the
+            reference's parts are unknown (module docstring).
         threshold: the ratio above which damage is declared.
         reference_source: "model.meta", "given" or "computed: <dataset> (<split>)".
         measure: "point" or "block" (softnerf.tasks.damage.measure); downsample: N (None: per image,
@@ -62,6 +72,8 @@ class DetectionReport:
         shape: 3D metrics (softnerf.eval.metrics) on configurations with ground-truth meshes, or {}.
         seconds: wall time.
         data: the new dataset's folder.
+        excess_ratio, missing_ratio: each part's ratio to the reference's (None: parts unknown).
+        reference_parts: the reference's (excess, missing), or None.
     """
 
     damaged: bool
@@ -80,6 +92,9 @@ class DetectionReport:
     shape: dict[str, Any] = field(default_factory=dict)
     seconds: float = 0.0
     data: str = ""
+    excess_ratio: float | None = None
+    missing_ratio: float | None = None
+    reference_parts: tuple[float, float] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """A strict-JSON-ready dictionary (non-finite numbers as None)."""
@@ -92,7 +107,8 @@ class DetectionReport:
         text = (
             f"{verdict}: mask MSE ({self.measure} measure, N={n}) on {self.frames} new images of "
             f"{self.configs} configurations {self.new_error:.5f} vs reference {self.reference_error:.5f} "
-            f"({self.reference_source}); ratio {self.ratio:.2f} (threshold {self.threshold:.2f}); "
+            f"({self.reference_source}); ratio {self.ratio:.2f}{self._parts()}, "
+            f"threshold {self.threshold:.2f}; "
             f"{100 * self.flagged_share:.0f} % of configurations above it"
         )
         if self.shape:
@@ -103,6 +119,15 @@ class DetectionReport:
             )
         return text
 
+    def _parts(self) -> str:
+        if self.excess_ratio is None or self.missing_ratio is None:
+            return " (of the sums)"
+        return f" (excess {self.excess_ratio:.2f}, missing {self.missing_ratio:.2f})"
+
+
+def _ratio(new: float, ref: float) -> float:
+    return new / ref if ref > 0 else (math.inf if new > 0 else 1.0)
+
 
 def detect(
     model: Any,
@@ -112,7 +137,7 @@ def detect(
     views: int | None = 4,
     max_configs: int | None = 32,
     split: str | None = None,
-    reference_split: str = "train",
+    reference_split: str | None = None,
     measure: Measure = "point",
     downsample: int | None = None,
     mesh_configs: int = 3,
@@ -127,14 +152,15 @@ def detect(
             the 3D metrics `mesh`).
         dataset: the new observations (`softnerf.data.Dataset`).
         reference: the model's own error on its original data: None: stored in `model.meta` for this
-            measure (`stored_reference`); a number: measured before by this measure; or the original
-            dataset (a `Dataset`), on which it is computed now.
-        threshold: damage is declared when new error / reference error exceeds it.
+            measure (`store_reference`); a number (its MSE) or an (excess, missing) pair, measured before
+            by this measure; or the original dataset (a `Dataset`), on which it is computed now.
+        threshold: damage is declared when the ratio (module docstring) exceeds it.
         views: images per configuration (evenly spaced over its views); None: all.
         max_configs: configurations of the new dataset (a seeded random subset; the reference dataset's
             too); None: all.
         split: which frames of the new dataset (None: all of them).
-        reference_split: the split of a reference dataset (default "train": what the model was fitted to).
+        reference_split: the split of a reference dataset (None: its held-out configurations where it has
+            some, else its training views: `measure.heldout_split`).
         measure: "point" (default) or "block" (softnerf.tasks.damage.measure).
         downsample: N (default: point: about 25 x 25 points per image; block: the model's training N).
         mesh_configs: configurations with ground-truth meshes on which the 3D metrics are computed (0: none).
@@ -149,6 +175,7 @@ def detect(
     if not threshold > 0:
         raise ValueError(f"threshold: must be > 0, got {threshold}")
     check_measure(measure)
+    parts: tuple[float, float] | None = None
     if reference is None:
         ref = stored_reference(model, measure, downsample)
         if ref is None:
@@ -157,25 +184,41 @@ def detect(
                 "the original dataset as reference (softnerf damage detect --reference DATA)"
                 + ("" if measure == "block" else ", or use the training's own with measure='block'")
             )
+        parts = stored_reference_parts(model, measure, downsample)
         source = "model.meta"
-    elif isinstance(reference, int | float):
-        ref, source = float(reference), "given"
-        if not (math.isfinite(ref) and ref >= 0):
-            raise ValueError(f"reference: a reference error must be a finite number >= 0, got {reference}")
+    elif isinstance(reference, int | float | tuple | list):
+        values = [float(reference)] if isinstance(reference, int | float) else [float(v) for v in reference]
+        if len(values) not in (1, 2) or not all(math.isfinite(v) and v >= 0 for v in values):
+            raise ValueError(
+                f"reference: expected an error >= 0 or an (excess, missing) pair of them, got {reference!r}"
+            )
+        parts = (values[0], values[1]) if len(values) == 2 else None
+        ref, source = sum(values), "given"
     else:
-        ref = reference_error(
-            model, reference, reference_split, views, max_configs, measure, downsample, command_mapping,
-            progress,
+        split_used = heldout_split(reference) if reference_split is None else reference_split
+        parts = reference_error(
+            model, reference, split_used, views, max_configs, measure, downsample, command_mapping, progress,
+            parts=True,
         )  # fmt: skip
-        source = f"computed: {reference.root} ({reference_split})"
+        ref, source = sum(parts), f"computed: {reference.root} ({split_used})"
     frames = select_frames(dataset, split, views, max_configs)
     if not frames:
         raise ValueError(f"{dataset.root}: no frames with masks" + (f" in split {split!r}" if split else ""))
-    errs = mask_errors(model, dataset, frames, measure, downsample, command_mapping, progress)
-    new = mean_error(errs)
-    per_config = {c: float(np.mean(v)) for c, v in errs.items()}
-    ratio = new / ref if ref > 0 else (math.inf if new > 0 else 1.0)
-    flagged = float(np.mean([(v / ref if ref > 0 else math.inf) > threshold for v in per_config.values()]))
+    errs = mask_errors(model, dataset, frames, measure, downsample, command_mapping, progress, parts=True)
+    new_parts = mean_error(errs)
+    new = sum(new_parts)
+
+    part_refs = None if parts is None else [max(v, PART_FLOOR * ref) for v in parts]
+
+    def statistic(excess: float, missing: float) -> float:
+        if part_refs is None:
+            return _ratio(excess + missing, ref)
+        return max(_ratio(excess, part_refs[0]), _ratio(missing, part_refs[1]))
+
+    ratio = statistic(*new_parts)
+    per_config = {c: float(np.mean([sum(e) for e in v])) for c, v in errs.items()}
+    per_config_ratio = [statistic(*np.mean(np.asarray(v), axis=0)) for v in errs.values()]
+    flagged = float(np.mean([r > threshold for r in per_config_ratio]))
     shape: dict[str, Any] = {}
     if mesh_configs > 0 and hasattr(model, "mesh"):
         with_mesh = [c for c in sorted(per_config) if dataset.mesh_path(c) is not None][:mesh_configs]
@@ -197,4 +240,7 @@ def detect(
         shape=shape,
         seconds=time.perf_counter() - t0,
         data=str(dataset.root),
+        excess_ratio=None if part_refs is None else _ratio(new_parts[0], part_refs[0]),
+        missing_ratio=None if part_refs is None else _ratio(new_parts[1], part_refs[1]),
+        reference_parts=parts,
     )

@@ -11,6 +11,11 @@ The error of one image is a mask MSE at reduced resolution (cheap on a CPU), by 
   `train.error_downsample`. A point sample of a block is not its average: that sampling error is a
   floor even a perfect model stays above, so this measure hardly sees a small damage.
 
+An image's MSE is the sum of two parts, kept apart for detection: the *excess*, mean(max(pred - gt, 0)^2),
+body the model predicts where the image shows none (a part lost), and the *missing*,
+mean(max(gt - pred, 0)^2), body seen where the model predicts none (a part bent or added; also where a
+model is short, as ours is at strong bends).
+
 Cable lengths of a dataset are mapped into the model's command space first: by their position in the
 dataset's own range ("range", the default: for the simulator, whose ranges have equal widths, the same
 winch displacement from rest), or taken as they are ("none").
@@ -81,15 +86,15 @@ def map_cable_lengths(
     return from_unit(to_unit(lengths, data_range), model_range)
 
 
-def frame_mask_error(
+def frame_mask_error_parts(
     model: Any,
     dataset: Any,
     frame: Any,
     cable_lengths: np.ndarray,
     measure: Measure = "point",
     downsample: int | None = None,
-) -> float:
-    """Mask MSE of one frame by a measure (module docstring)."""
+) -> tuple[float, float]:
+    """(excess, missing) of one frame by a measure (module docstring); their sum is its mask MSE."""
     check_measure(measure)
     cam = frame.camera
     n = measure_n(measure, cam, model, downsample)
@@ -103,8 +108,20 @@ def frame_mask_error(
     cables = torch.as_tensor(np.asarray(cable_lengths), dtype=torch.float32)
     with torch.no_grad():
         out = model.render_pixels(cam, cables, pix, with_rgb=False)
-    pred = out["mask"].detach().float().cpu().numpy().reshape(-1).clip(0.0, 1.0)
-    return float(np.mean((pred - gt) ** 2))
+    diff = out["mask"].detach().float().cpu().numpy().reshape(-1).clip(0.0, 1.0) - gt
+    return float(np.mean(np.maximum(diff, 0.0) ** 2)), float(np.mean(np.maximum(-diff, 0.0) ** 2))
+
+
+def frame_mask_error(
+    model: Any,
+    dataset: Any,
+    frame: Any,
+    cable_lengths: np.ndarray,
+    measure: Measure = "point",
+    downsample: int | None = None,
+) -> float:
+    """Mask MSE of one frame by a measure (module docstring)."""
+    return sum(frame_mask_error_parts(model, dataset, frame, cable_lengths, measure, downsample))
 
 
 def select_frames(
@@ -141,21 +158,32 @@ def mask_errors(
     downsample: int | None = None,
     command_mapping: CommandMapping = "range",
     progress: bool = False,
-) -> dict[int, list[float]]:
-    """Per configuration, the mask MSE of each of `frames` (cable lengths mapped to the model)."""
+    parts: bool = False,
+) -> dict[int, list[Any]]:
+    """Per configuration, the mask MSE of each of `frames` (cable lengths mapped to the model); with
+    `parts`, its (excess, missing) instead."""
     model_range = np.asarray(model.cable_length_range)
-    out: dict[int, list[float]] = {}
+    out: dict[int, list[Any]] = {}
     for f in tqdm(frames, desc="masks", unit="view", disable=not progress):
         cables = map_cable_lengths(f.cable_lengths, dataset.cable_length_range, model_range, command_mapping)
-        out.setdefault(int(f.config), []).append(
-            frame_mask_error(model, dataset, f, cables, measure, downsample)
-        )
+        err = frame_mask_error_parts(model, dataset, f, cables, measure, downsample)
+        out.setdefault(int(f.config), []).append(err if parts else sum(err))
     return out
 
 
-def mean_error(errors: dict[int, list[float]]) -> float:
-    """The mean over all images of `mask_errors`' result."""
-    return float(np.mean([e for v in errors.values() for e in v]))
+def mean_error(errors: dict[int, list[Any]]) -> Any:
+    """The mean over all images of `mask_errors`' result: a float, or (excess, missing) for its parts."""
+    values = np.asarray([e for v in errors.values() for e in v], dtype=np.float64)
+    if values.ndim == 1:
+        return float(values.mean())
+    return float(values[:, 0].mean()), float(values[:, 1].mean())
+
+
+def heldout_split(dataset: Any) -> str:
+    """The split a model's reference error is measured on: its dataset's held-out configurations ("test",
+    the motions it was not fitted to, as new data will be) where there are some with masks, else
+    "train"."""
+    return "test" if any(f.split == "test" and f.mask_path is not None for f in dataset.frames) else "train"
 
 
 def stored_reference(model: Any, measure: Measure = "point", downsample: int | None = None) -> float | None:
@@ -173,39 +201,57 @@ def stored_reference(model: Any, measure: Measure = "point", downsample: int | N
     return None
 
 
+def stored_reference_parts(
+    model: Any, measure: Measure = "point", downsample: int | None = None
+) -> tuple[float, float] | None:
+    """The (excess, missing) of `stored_reference`, where `store_reference` kept them; else None."""
+    rec = (getattr(model, "meta", None) or {}).get("detection_reference") or {}
+    if rec.get("measure") == measure and rec.get("downsample") == downsample and rec.get("parts") is not None:
+        excess, missing = rec["parts"]
+        return float(excess), float(missing)
+    return None
+
+
 def reference_error(
     model: Any,
     reference: Any,
-    split: str = "train",
+    split: str | None = None,
     views: int | None = 4,
     max_configs: int | None = 32,
     measure: Measure = "point",
     downsample: int | None = None,
     command_mapping: CommandMapping = "range",
     progress: bool = False,
-) -> float:
-    """The model's mean mask MSE on a reference dataset (its original data), by the detection measure."""
+    parts: bool = False,
+) -> Any:
+    """The model's mean mask MSE on a reference dataset (its original data) by the detection measure, on
+    `split` (None: `heldout_split`); with `parts`, (excess, missing)."""
+    split = heldout_split(reference) if split is None else split
     frames = select_frames(reference, split, views, max_configs)
     if not frames:
         raise ValueError(f"{reference.root}: no frames with masks in split {split!r} for the reference error")
-    return mean_error(mask_errors(model, reference, frames, measure, downsample, command_mapping, progress))
+    errors = mask_errors(model, reference, frames, measure, downsample, command_mapping, progress, parts)
+    return mean_error(errors)
 
 
 def store_reference(
     model: Any,
-    error: float,
+    error: Any,
     measure: Measure = "point",
     downsample: int | None = None,
     data: str | Path = "",
     split: str = "train",
 ) -> None:
     """Keep a reference error measured on the model's original data (`reference_error`, on the split
-    `split` of the dataset `data`) in model.meta["detection_reference"]; later
-    `detect(model, new, reference=None)` uses it. Save the model to keep it on disk."""
+    `split` of the dataset `data`; a float, or its (excess, missing) parts) in
+    model.meta["detection_reference"]; later `detect(model, new, reference=None)` uses it. Save the model
+    to keep it on disk."""
+    parts = None if isinstance(error, int | float) else [float(error[0]), float(error[1])]
     model.meta["detection_reference"] = {
         "measure": measure,
         "downsample": downsample,
-        "error": float(error),
+        "error": float(error) if parts is None else sum(parts),
+        "parts": parts,
         "data": str(data),
         "split": split,
     }

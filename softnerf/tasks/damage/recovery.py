@@ -3,7 +3,7 @@
 Recovery continues the model's own training (the `Trainer`) on the new data's train split, past its
 coarse phase: all hash levels on, NeuS annealing done, error-guided sampling from the first iteration.
 It evaluates on the held-out part every `eval_every` iterations and writes that error curve, and it
-stores the recovered model's own error as its new detection reference.
+stores the recovered model's own error on those held-out configurations as its new detection reference.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import numpy as np
 from softnerf.tasks.damage.measure import (
     CommandMapping,
     Measure,
+    heldout_split,
     map_cable_lengths,
     mask_errors,
     mean_error,
@@ -204,7 +205,7 @@ def recover(
         config: training config (default: the model's own, see `recovery_config`).
         lr_scale: scales both learning rates of the config.
         eval_views, eval_max_configs: held-out images per configuration and configurations evaluated.
-        reference_views: images per training configuration (of at most 64 configurations) on which the
+        reference_views: images per held-out configuration (of at most 64 configurations) on which the
             recovered model's own error is measured and stored as its detection reference.
         mesh_configs: held-out configurations with ground-truth meshes for the 3D metrics (0: none).
         mesh_resolution: grid points per axis of those meshes.
@@ -256,8 +257,11 @@ def recover(
         evaluate_now()
     recovered = trainer.model
     recovered.meta = dict(recovered.meta)
-    own = reference_error(recovered, data, "train", reference_views, 64, measure, downsample, "none")
-    store_reference(recovered, own, measure, downsample, data=dataset.root, split="train")
+    split = heldout_split(data)  # the motions it was not fitted to, as new data will be
+    own = reference_error(
+        recovered, data, split, reference_views, 64, measure, downsample, "none", parts=True
+    )
+    store_reference(recovered, own, measure, downsample, data=dataset.root, split=split)
     recovered.meta["recovery"] = {
         "data": str(dataset.root),
         "iterations": trainer.iteration,
