@@ -252,6 +252,8 @@ class TrainConfig:
     w_eikonal: float = 0.1
     w_mask: float = 0.1
     mask_loss_pass_through: bool = False  # Eq. 8's clamp passes the gradient (see model.losses.mask_loss)
+    # ours, 0 in the paper's preset: the silhouette on each ray's smallest SDF (losses.silhouette_sdf_loss)
+    w_mask_sdf: float = 0.0
     eikonal: Literal["analytic", "finite_difference"] = "analytic"
     fd_eps: float = 1e-3  # finite-difference step in normalised units
     color_loss_in_mask_only: bool = False  # real data: the background is not part of the model
@@ -299,7 +301,7 @@ class TrainConfig:
                 "threads")},
             **{k: (_positive, "a number > 0") for k in ("lr", "lr_mlp", "fd_eps")},
             **{k: (_non_negative, "a number >= 0") for k in (
-                "w_color", "w_eikonal", "w_mask", "error_floor")},
+                "w_color", "w_eikonal", "w_mask", "w_mask_sdf", "error_floor")},
             "lr_final_ratio": (lambda v: isinstance(v, int | float) and 0 <= v <= 1, "a number in [0, 1]"),
             "n_error_rays": (lambda v: isinstance(v, int) and 0 <= v <= self.rays_per_image,
                              f"an integer in 0..rays_per_image ({self.rays_per_image})"),

@@ -5,6 +5,7 @@ import csv
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from softnerf.config import Config, tiny
 from softnerf.data import load_dataset, simulate_dataset
@@ -186,6 +187,43 @@ def test_mask_loss_pass_through_pulls_in_a_robot_pixel_rendered_empty():
     eps = 1e-3
     expected = torch.tensor([-1 / eps, -1 / 0.5, 1 / eps]) / 3
     assert torch.allclose(acc.grad, expected, rtol=1e-4)
+
+
+def test_silhouette_sdf_loss_pulls_a_sphere_towards_a_robot_pixel_it_misses():
+    from softnerf.model.losses import silhouette_sdf_loss
+
+    t = torch.linspace(-1.0, 1.0, 201)  # samples 0.01 apart along x: the smallest SDF is at t = 0
+    alpha = 100.0
+
+    def rays_at(heights):  # rays along x at these heights y, and the sphere |x - c| - 0.3 along them
+        centre = torch.zeros(3, requires_grad=True)
+        h = torch.tensor(heights)
+        pts = torch.stack([t.expand(len(h), -1), h[:, None].expand(-1, 201), torch.zeros(len(h), 201)], -1)
+        return centre, (pts - centre).norm(dim=-1) - 0.3
+
+    # a robot pixel missed by 0.2, one hit (explained: no loss), background missed by 0.5 (explained),
+    # and background hit at y = -0.1 (d = -0.2: the body must leave the ray)
+    _, sdf = rays_at([0.5, 0.1, 0.8, -0.1])
+    loss = silhouette_sdf_loss(sdf, torch.ones(4, 201), torch.tensor([1.0, 1.0, 0.0, 0.0]), alpha)
+    # BCE(sigmoid(-alpha d), y) / alpha = softplus(alpha d) / alpha for y = 1, softplus(-alpha d) for y = 0
+    expected = (F.softplus(torch.tensor(alpha * 0.2)) + F.softplus(torch.tensor(alpha * 0.2))) / alpha / 4
+    assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
+    # a robot pixel missed by 0.2 or by 0.6: the same pull of ~1 on the centre towards the ray (+y), where
+    # the opacity of Eq. 8 (sigmoid(-inv_s d)) and its gradient are already ~0
+    for height in (0.5, 0.9):
+        centre, sdf = rays_at([height])
+        loss = silhouette_sdf_loss(sdf, torch.ones(1, 201), torch.ones(1), alpha)
+        assert loss.item() == pytest.approx(height - 0.3, rel=1e-4)
+        loss.backward()
+        torch.testing.assert_close(centre.grad, torch.tensor([0.0, -1.0, 0.0]), atol=1e-4, rtol=0)
+    # an explained robot pixel costs nothing and pulls nothing
+    centre, sdf = rays_at([0.1])
+    loss = silhouette_sdf_loss(sdf, torch.ones(1, 201), torch.ones(1), alpha)
+    loss.backward()
+    assert loss.item() == 0.0 and not centre.grad.abs().any()
+    # samples outside the scene box are not counted
+    _, sdf = rays_at([0.5])
+    assert silhouette_sdf_loss(sdf, torch.zeros(1, 201), torch.ones(1), alpha).item() == 0.0
 
 
 def test_silhouette_box_sampler_draws_inside_the_grown_box_only():

@@ -32,6 +32,7 @@ class RenderOutput:
     weights: torch.Tensor  # (R, S)
     gradients: torch.Tensor | None  # (R, S, 3) SDF gradients at the samples (for Eq. 7)
     inside: torch.Tensor  # (R, S) samples inside the scene box (Eikonal is averaged over these)
+    sdf: torch.Tensor | None = None  # (R, S) the SDF at the samples (the silhouette SDF loss)
 
 
 def transmittance_weights(alpha: torch.Tensor) -> torch.Tensor:
@@ -250,4 +251,6 @@ def render_neus(
     color = (weights[..., None] * rgb).sum(dim=1) + (1.0 - mask)[:, None] * background
     depth = (weights * mid_z).sum(dim=-1) / mask.clamp_min(1e-6)
     inside = inside_box(pts.reshape(-1, 3)).reshape(R, S)
-    return RenderOutput(rgb=color, mask=mask, depth=depth, weights=weights, gradients=grad, inside=inside)
+    return RenderOutput(
+        rgb=color, mask=mask, depth=depth, weights=weights, gradients=grad, inside=inside, sdf=sdf
+    )

@@ -11,7 +11,7 @@ from torch import Tensor, nn
 
 from softnerf.config import RenderConfig, TrainConfig
 from softnerf.model.fields import KinematicSDFField
-from softnerf.model.losses import color_loss, eikonal_loss, mask_loss
+from softnerf.model.losses import color_loss, eikonal_loss, mask_loss, silhouette_sdf_loss
 from softnerf.model.methods.base import Losses, RayOptions, SelfModelNet
 from softnerf.render.neus import (
     RenderOutput,
@@ -201,8 +201,12 @@ class SoftNeRF(SelfModelNet):
 
     def losses(self, out: RenderOutput, batch: dict[str, torch.Tensor], train: TrainConfig) -> Losses:
         weight = batch["mask"] if train.color_loss_in_mask_only else None
-        return {
+        terms = {
             "color": (train.w_color, color_loss(out.rgb, batch["rgb"], weight)),  # Eq. 3
             "eikonal": (train.w_eikonal, eikonal_loss(out.gradients, out.inside)),  # Eq. 7
             "mask": (train.w_mask, mask_loss(out.mask, batch["mask"], train.mask_loss_pass_through)),  # Eq. 8
         }  # summed by the trainer: Eq. 9
+        if train.w_mask_sdf > 0 and out.sdf is not None:
+            loss = silhouette_sdf_loss(out.sdf, out.inside, batch["mask"], self.field.inv_s())
+            terms["mask_sdf"] = (train.w_mask_sdf, loss)
+        return terms
