@@ -484,3 +484,15 @@ def test_cli_plan_and_damage_detect(trunk_data, tiny_model, tmp_path, capsys):
     ])  # fmt: skip
     assert "ratio" in capsys.readouterr().out
     assert json.loads((tmp_path / "detect.json").read_text())["frames"] == 6
+
+
+def test_scenario_refuses_new_data_with_the_intact_datasets_seed(tmp_path):
+    from types import SimpleNamespace
+
+    from softnerf.experiments.damage_scenario import simulated_like
+
+    meta = {"simulation": {"seed": 1, "configs": 4}}
+    intact = SimpleNamespace(root=tmp_path / "intact", meta=meta, robot=None)
+    with pytest.raises(ValueError, match=r"transforms.json: simulation.seed is 1"):
+        simulated_like(intact, tmp_path / "fresh", 0, 1, {}, False)
+    assert not (tmp_path / "fresh").exists()

@@ -37,6 +37,11 @@ def simulated_like(
     if (out / "transforms.json").is_file():
         return load_dataset(out)
     sim = dict(intact.meta.get("simulation", {}))
+    if sim.get("seed") is not None and int(sim["seed"]) == int(seed):
+        raise ValueError(
+            f"{intact.root / 'transforms.json'}: simulation.seed is {seed}, the seed asked for the new data: "
+            "they would repeat the intact data's motions; pass another seed"
+        )
     kw = {k: sim.get(k) for k in ("configs", "views", "resolution", "test_configs")}
     kw.update({k: v for k, v in sizes.items() if v is not None})
     if any(v is None for v in kw.values()):
