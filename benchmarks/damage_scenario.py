@@ -19,7 +19,6 @@ Writes the JSON at --out (default benchmarks/damage_scenario.json), a markdown s
 from __future__ import annotations
 
 import argparse
-import platform
 import time
 from pathlib import Path
 
@@ -27,6 +26,7 @@ import torch
 
 from softnerf.config import preset
 from softnerf.data import simulate_dataset
+from softnerf.eval.report import machine_info
 from softnerf.experiments.damage_scenario import run_scenario, scenario_markdown
 from softnerf.tasks.damage import DEFAULT_THRESHOLD
 from softnerf.train.trainer import train_run
@@ -105,7 +105,7 @@ def main() -> None:
         "intact_data": str(data),
         "run": str(run),
         "train_seconds": train_seconds,
-        "machine": {"platform": platform.platform(), "torch_threads": torch.get_num_threads()},
+        "machine": machine_info(args.device),  # with the code's commit ("code_version")
         "seconds": round(time.perf_counter() - t0, 1),
         "report": report,
     }
