@@ -10,16 +10,15 @@ and centreline errors, the seconds per plan and Fig. 6-like pictures of the best
 
 from __future__ import annotations
 
-import platform
 import time
 from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
-import torch
 import tyro
 
 from softnerf.data import load_dataset
+from softnerf.eval.report import machine_info
 from softnerf.model import SelfModel
 from softnerf.robot import TrunkSpec, simulate_shape
 from softnerf.tasks.commands import check_run, robot_spec
@@ -305,11 +304,7 @@ def run_benchmark(
         "split": split,
         "plan_config": vars(cfg),
         "model": {"method": model.method, "preset": model.config.preset, "meta": model.meta},
-        "machine": {
-            "platform": platform.platform(),
-            "torch_threads": torch.get_num_threads(),
-            "device": str(model.device),
-        },
+        "machine": machine_info(str(model.device)),  # with the code's commit ("code_version")
         "summary": summary,
         "rows": rows,
         "figures": figures,
