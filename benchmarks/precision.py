@@ -9,7 +9,8 @@ Rows (each a config made from the `fast` preset, trained with `--iters` and its 
   rays, the NeuS sharpness at the MLP rate; the paper's field (F_k concatenated) in both;
 - `config_error`: `fast` with half of each step's images drawn by their configuration's mask error;
 - `mask_sdf`: `fast` with the silhouette loss on each ray's smallest SDF (`train.w_mask_sdf` 0.1);
-- `deformation`: `fast` with the cable-conditioned warp into a canonical body (`field.deformation`).
+- `deformation`: `fast` with the cable-conditioned warp into a canonical body (`field.deformation`);
+- `box_error_map`: `fast` with the error maps on the silhouette's box, 8 x 8 blocks (`train.error_map`).
 
 Each row trains in its own process (`softnerf train`, one thread unless `--threads`), then
 `softnerf eval` meshes every test configuration at `--resolution`^3 and scores it
@@ -38,6 +39,7 @@ ROWS = {
     "config_error": ["--train.config-error-share", "0.5"],
     "mask_sdf": ["--train.w-mask-sdf", "0.1"],
     "deformation": ["--field.deformation"],
+    "box_error_map": ["--train.error-map", "box"],
 }  # fmt: skip
 # (metric key, statistic, label, goal, direction) of the goal table
 GOALS = [

@@ -270,6 +270,11 @@ class TrainConfig:
     error_refresh_every: int = 1000  # iterations between refreshes of a share of the error maps
     error_refresh_images: int = 0  # images refreshed each time, 0 = all
     error_floor: float = 1e-3  # added to the error map so the PDF covers every pixel
+    # ours, "image" in the paper's preset: "box" puts the error map on each image's grown silhouette box,
+    # error_box_blocks x error_box_blocks blocks (train.samplers.BoxErrorPixelSampler), instead of N x N
+    # pixel blocks over the whole image
+    error_map: Literal["image", "box"] = "image"
+    error_box_blocks: int = 8
     # ours, 0 in the paper's preset: rays per image drawn uniformly inside the silhouette's box (grown
     # by box_margin times its size); the rest of the uniform rays still cover the whole frame
     box_rays: int = 0
@@ -295,6 +300,7 @@ class TrainConfig:
         _check("train.", self, {
             **{k: (_at_least(1), "an integer >= 1") for k in (
                 "iters", "rays_per_image", "images_per_iter", "error_downsample", "error_refresh_every",
+                "error_box_blocks",
                 "log_every", "checkpoint_every", "level_every", "start_levels")},
             **{k: (_at_least(0), "an integer >= 0") for k in (
                 "warmup_iters", "cos_anneal_iters", "coarse_iters", "error_refresh_images", "seed",

@@ -299,3 +299,58 @@ def test_config_error_share_draws_part_of_each_step_by_error_and_resumes_it(tiny
     with pytest.raises(ValueError, match="train.config_error_share"):
         cfg.train.config_error_share = 1.5
         cfg.train.__post_init__()
+
+
+def test_box_error_map_splits_the_silhouette_box_into_blocks():
+    from softnerf.train.samplers import BoxErrorPixelSampler
+
+    # one 12 x 16 image whose box is columns 2..9, rows 1..8 (exclusive 10, 9): 4 x 4 blocks of 2 x 2
+    boxes = torch.tensor([[2, 1, 10, 9]])
+    sampler = BoxErrorPixelSampler(boxes, height=12, width=16, blocks=4)
+    assert sampler.col_edges[0].tolist() == [2, 4, 6, 8, 10] and sampler.row_edges[0].tolist() == [
+        1,
+        3,
+        5,
+        7,
+        9,
+    ]
+    mask = torch.zeros(12, 16, dtype=torch.uint8)
+    mask[1:3, 2:4] = 1  # the first block full
+    mask[3, 4] = 1  # a quarter of block (1, 1)
+    mask[0, :] = 1  # outside the box: not counted
+    down = sampler.downsample_mask(mask)
+    expected = torch.zeros(4, 4)
+    expected[0, 0], expected[1, 1] = 1.0, 0.25
+    torch.testing.assert_close(down, expected)
+    # block centres, in the ray generator's convention (pixel k's centre is k + 0.5): block (0, 0) covers
+    # columns 2-3 and rows 1-2, so its centre is at (3, 2), i.e. coordinates (2.5, 1.5)
+    pix = sampler.block_pixels(0)
+    assert pix.shape == (16, 2) and pix[0].tolist() == [2.5, 1.5] and pix[-1].tolist() == [8.5, 7.5]
+    # draws stay inside the box and follow the map: block (2, 3) holds almost all of the error
+    sampler.update(0, torch.zeros(16), torch.zeros(4, 4), iteration=0)
+    sampler.error_maps[0, 2, 3] = 1.0
+    idx = sampler.sample(torch.zeros(4, dtype=torch.long), 500, torch.Generator().manual_seed(0))
+    cols, rows = idx[:, 1], idx[:, 2]
+    assert cols.min() >= 2 and cols.max() <= 9 and rows.min() >= 1 and rows.max() <= 8
+    in_block = ((cols >= 8) & (cols < 10) & (rows >= 5) & (rows < 7)).float().mean()
+    assert in_block > 0.95  # 1 against 15 x 1e-3 (the floor)
+    # a box narrower than the blocks: empty blocks have no area and are never drawn
+    narrow = BoxErrorPixelSampler(torch.tensor([[5, 5, 7, 6]]), height=12, width=16, blocks=4)
+    idx = narrow.sample(torch.zeros(1, dtype=torch.long), 200, torch.Generator().manual_seed(1))
+    assert set(idx[:, 1].tolist()) <= {5, 6} and set(idx[:, 2].tolist()) == {5}
+
+
+def test_training_with_the_box_error_map(tiny_data):
+    cfg = _cfg(iters=4)
+    cfg.train.coarse_iters = 2
+    cfg.train.error_map = "box"
+    cfg.train.error_box_blocks = 5
+    trainer = Trainer(cfg, load_dataset(tiny_data), device="cpu", progress=False)
+    assert trainer.box_sampler is None  # box_rays 0: the boxes serve the error map only
+    trainer.train()
+    sampler = trainer.error_sampler
+    assert sampler.error_maps.shape[1:] == (5, 5) and sampler.ready
+    refreshed = sampler.updated_at >= 0
+    assert (sampler.error_maps[refreshed] <= 1).all() and not torch.equal(
+        sampler.error_maps[refreshed], torch.ones_like(sampler.error_maps[refreshed])
+    )

@@ -1,5 +1,5 @@
 """Pixel samplers: uniform, uniform inside the silhouette's box, and the error-guided adaptive sampler
-of Sec. II-C.
+of Sec. II-C, over the whole image (the paper's) or over the silhouette's box (ours).
 
 The box sampler (ours) draws pixels uniformly from each image's silhouette bounding box, grown by a
 fraction of its size: the robot covers ~1.5 % of a frame, so uniform rays mostly see background. The
@@ -10,6 +10,10 @@ resolution (M_down: the input mask averaged over N x N blocks; M_render: the mod
 through the blocks' centres). The map is up-sampled to full size by nearest neighbour (each block's
 error spread over its N x N pixels) and normalised into a PDF; a pixel is drawn by choosing a block by
 its error, then a pixel inside it uniformly, which is exactly a draw from the up-sampled PDF.
+
+The box map (ours, `BoxErrorPixelSampler`) splits each image's grown silhouette box into B x B blocks
+instead, so the block size follows the robot's size in the image. At 200 px with N = 20 the robot
+spans 2-3 of the paper's blocks; the paper's images (1300 px, N = 20) give it about 20 times more.
 """
 
 from __future__ import annotations
@@ -77,11 +81,12 @@ class ErrorGuidedPixelSampler:
     def ready(self) -> bool:
         return bool((self.updated_at >= 0).any())
 
-    def block_pixels(self) -> torch.Tensor:
-        """(h * w, 2) pixel coordinates (column, row) of the blocks' centres (`block_centres`)."""
+    def block_pixels(self, image_id: int = 0) -> torch.Tensor:
+        """(h * w, 2) pixel coordinates (column, row) of the blocks' centres (`block_centres`); the same
+        for every image."""
         return block_centres(self.height, self.width, self.N)
 
-    def downsample_mask(self, mask: torch.Tensor) -> torch.Tensor:
+    def downsample_mask(self, mask: torch.Tensor, image_id: int = 0) -> torch.Tensor:
         """(H, W) bool/uint8 mask -> (h, w) block averages in [0, 1]."""
         return block_average(mask, self.N)
 
@@ -166,3 +171,57 @@ class ConfigErrorSampler:
 
     def load_state_dict(self, state: dict) -> None:
         self.error.copy_(state["error"])
+
+
+class BoxErrorPixelSampler(ErrorGuidedPixelSampler):
+    """The error map over each image's grown silhouette box (`SilhouetteBoxSampler.boxes`): B x B blocks
+    whose edges are the box's split into B near-equal integer parts (a block of a box narrower than B
+    pixels can be empty: it has no area and is never drawn). Otherwise as `ErrorGuidedPixelSampler`."""
+
+    def __init__(self, boxes: torch.Tensor, height: int, width: int, blocks: int, floor: float = 1e-3):
+        super().__init__(boxes.shape[0], height, width, 1, floor)
+        self.h = self.w = int(blocks)
+        self.error_maps = torch.ones(boxes.shape[0], self.h, self.w)
+        steps = torch.arange(self.h + 1, dtype=torch.float64) / self.h
+        c0, r0, c1, r1 = boxes.double().unbind(-1)
+        self.col_edges = (c0[:, None] + steps * (c1 - c0)[:, None]).round().long()  # (n, B + 1)
+        self.row_edges = (r0[:, None] + steps * (r1 - r0)[:, None]).round().long()
+
+    def _sizes(self, image_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Block widths (len, B) and heights (len, B) of these images."""
+        cols, rows = self.col_edges[image_ids], self.row_edges[image_ids]
+        return cols[:, 1:] - cols[:, :-1], rows[:, 1:] - rows[:, :-1]
+
+    def block_pixels(self, image_id: int = 0) -> torch.Tensor:
+        """(B * B, 2) pixel coordinates (column, row) of image `image_id`'s block centres, row-major."""
+        cols, rows = self.col_edges[image_id].float(), self.row_edges[image_id].float()
+        cc = (0.5 * (cols[:-1] + cols[1:]) - 0.5).clamp(0, self.width - 1)
+        rr = (0.5 * (rows[:-1] + rows[1:]) - 0.5).clamp(0, self.height - 1)
+        r, c = torch.meshgrid(rr, cc, indexing="ij")
+        return torch.stack([c.reshape(-1), r.reshape(-1)], dim=-1)
+
+    def downsample_mask(self, mask: torch.Tensor, image_id: int = 0) -> torch.Tensor:
+        """(H, W) mask -> (B, B) averages over image `image_id`'s blocks (0 for an empty block)."""
+        m = torch.as_tensor(mask) > 0
+        integral = torch.zeros(self.height + 1, self.width + 1, dtype=torch.float64)
+        integral[1:, 1:] = m.double().cumsum(0).cumsum(1)
+        cols, rows = self.col_edges[image_id], self.row_edges[image_id]
+        r0, r1, c0, c1 = rows[:-1, None], rows[1:, None], cols[None, :-1], cols[None, 1:]
+        total = integral[r1, c1] - integral[r0, c1] - integral[r1, c0] + integral[r0, c0]
+        area = ((r1 - r0) * (c1 - c0)).double()
+        return torch.where(area > 0, total / area.clamp(min=1), torch.zeros_like(total)).float()
+
+    def sample(self, image_ids: torch.Tensor, n: int, generator: torch.Generator) -> torch.Tensor:
+        """-> (len(image_ids) * n, 3) rows of (image, column, row) drawn from each image's box PDF."""
+        B = image_ids.shape[0]
+        widths, heights = self._sizes(image_ids)
+        area = (heights[:, :, None] * widths[:, None, :]).reshape(B, -1).float()
+        err = self.error_maps[image_ids].reshape(B, -1) + self.floor
+        block = torch.multinomial(err * area, n, replacement=True, generator=generator)
+        by, bx = block // self.w, block % self.w
+        r0 = self.row_edges[image_ids].gather(1, by)
+        c0 = self.col_edges[image_ids].gather(1, bx)
+        rows = r0 + (torch.rand(B, n, generator=generator) * heights.gather(1, by)).long()
+        cols = c0 + (torch.rand(B, n, generator=generator) * widths.gather(1, bx)).long()
+        ids = image_ids[:, None].expand(B, n)
+        return torch.stack([ids, cols, rows], dim=-1).reshape(-1, 3)

@@ -4,7 +4,8 @@ Schedule (all in `TrainConfig`):
 - iterations < coarse_iters: pixels drawn uniformly (the coarse phase of Sec. II-C);
 - at coarse_iters, and every `error_refresh_every` iterations after it, the `error_refresh_images` error
   maps refreshed longest ago (never-rendered first; 0 = all of them) are rendered at 1/N resolution
-  (error_downsample = N); a map not rendered yet is uniform. Each image's rays are `n_error_rays`
+  (error_downsample = N; with `error_map` "box", ours, on error_box_blocks^2 blocks of each image's grown
+  silhouette box instead); a map not rendered yet is uniform. Each image's rays are `n_error_rays`
   drawn from its error-map PDF plus `rays_per_image - n_error_rays` drawn uniformly (64 + 192 in the paper);
 - `config_error_share` of each step's images (ours; 0 in the paper) are drawn by their configuration's
   running mask error (`ConfigErrorSampler`), the rest uniformly;
@@ -48,6 +49,7 @@ from softnerf.model.methods import RayOptions
 from softnerf.model.selfmodel import SelfModel
 from softnerf.render.rays import pixel_rays
 from softnerf.train.samplers import (
+    BoxErrorPixelSampler,
     ConfigErrorSampler,
     ErrorGuidedPixelSampler,
     SilhouetteBoxSampler,
@@ -160,15 +162,19 @@ class Trainer:
             self.init_background()
         self.generator = torch.Generator().manual_seed(self.tcfg.seed)
         self.uniform = UniformPixelSampler(self.data.height, self.data.width)
-        self.box_sampler = (
-            SilhouetteBoxSampler(self.data.mask, self.tcfg.box_margin) if self.tcfg.box_rays else None
+        t = self.tcfg
+        boxes = (
+            SilhouetteBoxSampler(self.data.mask, t.box_margin) if t.box_rays or t.error_map == "box" else None
         )
-        self.error_sampler = ErrorGuidedPixelSampler(
-            len(self.data),
-            self.data.height,
-            self.data.width,
-            self.tcfg.error_downsample,
-            self.tcfg.error_floor,
+        self.box_sampler = boxes if t.box_rays else None
+        self.error_sampler = (
+            BoxErrorPixelSampler(
+                boxes.boxes, self.data.height, self.data.width, t.error_box_blocks, t.error_floor
+            )
+            if t.error_map == "box"
+            else ErrorGuidedPixelSampler(
+                len(self.data), self.data.height, self.data.width, t.error_downsample, t.error_floor
+            )
         )
         self.config_sampler = (
             ConfigErrorSampler(self.data.configs, self.tcfg.config_error_rate)
@@ -281,14 +287,16 @@ class Trainer:
 
     # -- error maps (Sec. II-C) ------------------------------------------------------------------
     @torch.no_grad()
-    def render_masks_down(self, image_ids: torch.Tensor, chunk: int = 8192) -> torch.Tensor:
-        """The model's masks of the given images at 1/N resolution, (len, h * w). Rendered from the SDF
-        at the samples' section ends with Eq. 6 directly (no gradients needed)."""
+    def render_masks_down(self, image_ids: torch.Tensor, sampler: Any = None) -> torch.Tensor:
+        """The model's masks of the given images through the centres of an error map's blocks (default
+        the training's, `error_sampler`), (len, h * w). Rendered from the SDF at the samples' section
+        ends with Eq. 6 directly (no gradients needed)."""
         self.net.eval()
-        pix = self.error_sampler.block_pixels()
-        n_pix = pix.shape[0]
+        sampler = self.error_sampler if sampler is None else sampler
         out = []
         for i in image_ids.tolist():
+            pix = sampler.block_pixels(i)
+            n_pix = pix.shape[0]
             c2w = self.data.c2w[i].expand(n_pix, 4, 4)
             K = self.data.intrinsics[i].expand(n_pix, 4)
             o, d = pixel_rays(c2w, K, pix)
@@ -301,7 +309,7 @@ class Trainer:
             ids = image_ids[b0 : b0 + batch]
             rendered = self.render_masks_down(ids)
             for j, i in enumerate(ids.tolist()):
-                mask_down = self.error_sampler.downsample_mask(self.data.mask[i])
+                mask_down = self.error_sampler.downsample_mask(self.data.mask[i], i)
                 self.error_sampler.update(i, rendered[j], mask_down, self.iteration)
 
     def maybe_refresh_error_maps(self) -> None:
@@ -664,14 +672,16 @@ def finish_run(trainer: Trainer, dataset: Any) -> SelfModel:
 
 
 def training_summary(trainer: Trainer, max_images: int = 256) -> dict[str, float]:
-    """The model's own mask error on (a seeded subset of) its training images, at 1/N resolution:
-    the reference that damage detection compares new observations against."""
-    n = len(trainer.data)
+    """The model's own mask error on (a seeded subset of) its training images, at 1/N resolution over the
+    whole image (N = train.error_downsample, whichever error map trained it): the reference of damage
+    detection's "block" measure."""
+    n, data = len(trainer.data), trainer.data
     ids = torch.randperm(n, generator=torch.Generator().manual_seed(0))[: min(n, max_images)]
-    rendered = trainer.render_masks_down(ids)
+    blocks = ErrorGuidedPixelSampler(1, data.height, data.width, trainer.tcfg.error_downsample)
+    rendered = trainer.render_masks_down(ids, blocks)
     errors = []
     for j, i in enumerate(ids.tolist()):
-        down = trainer.error_sampler.downsample_mask(trainer.data.mask[i]).reshape(-1)
+        down = blocks.downsample_mask(data.mask[i]).reshape(-1)
         errors.append(float(((rendered[j] - down) ** 2).mean()))
     return {
         "mask_mse_down": float(np.mean(errors)),
