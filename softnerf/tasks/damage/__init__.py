@@ -4,7 +4,6 @@ reference error, 3D metrics), `detection` (`detect`), `recovery` (`recover`)."""
 from softnerf.tasks.damage.detection import DEFAULT_THRESHOLD, PART_FLOOR, DetectionReport, detect
 from softnerf.tasks.damage.measure import (
     GRID_POINTS,
-    frame_mask_error,
     frame_mask_error_parts,
     grid_pixels,
     heldout_split,
@@ -39,7 +38,6 @@ __all__ = [
     "RecoveryResult",
     "commands_in_model_space",
     "detect",
-    "frame_mask_error",
     "frame_mask_error_parts",
     "grid_pixels",
     "heldout_split",

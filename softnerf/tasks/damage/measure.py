@@ -112,18 +112,6 @@ def frame_mask_error_parts(
     return float(np.mean(np.maximum(diff, 0.0) ** 2)), float(np.mean(np.maximum(-diff, 0.0) ** 2))
 
 
-def frame_mask_error(
-    model: Any,
-    dataset: Any,
-    frame: Any,
-    cable_lengths: np.ndarray,
-    measure: Measure = "point",
-    downsample: int | None = None,
-) -> float:
-    """Mask MSE of one frame by a measure (module docstring)."""
-    return sum(frame_mask_error_parts(model, dataset, frame, cable_lengths, measure, downsample))
-
-
 def select_frames(
     dataset: Any,
     split: str | None = None,
