@@ -30,7 +30,7 @@ from softnerf.eval.report import machine_info
 from softnerf.experiments.damage_scenario import run_scenario, scenario_markdown
 from softnerf.tasks.damage import DEFAULT_THRESHOLD
 from softnerf.train.trainer import train_run
-from softnerf.utils import atomic_write_text, write_json
+from softnerf.utils import atomic_write_text, resolve_device, write_json
 
 
 def main() -> None:
@@ -105,7 +105,7 @@ def main() -> None:
         "intact_data": str(data),
         "run": str(run),
         "train_seconds": train_seconds,
-        "machine": machine_info(args.device),  # with the code's commit ("code_version")
+        "machine": machine_info(str(resolve_device(args.device))),  # with the commit ("code_version")
         "seconds": round(time.perf_counter() - t0, 1),
         "report": report,
     }

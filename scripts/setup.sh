@@ -14,8 +14,10 @@ PY=${PYTHON:-python3}
 # the fused CPU kernel (softnerf.model.hash_kernel; 30-60 s, cached) builds while pip fetches the extras
 .venv/bin/python -c "from softnerf.model.hash_kernel import available; raise SystemExit(not available())" &
 kernel=$!
+trap 'kill "$kernel" 2>/dev/null || true' EXIT  # an install that fails stops the build too
 .venv/bin/python -m pip install -q -e ".[dev,real,viewer]"
 wait "$kernel" || echo "setup: the fused CPU kernel did not build; training will use the pure-PyTorch grid"
+trap - EXIT
 if ! command -v chromium >/dev/null 2>&1; then
     if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
         echo "setup: installing Debian's chromium for the viewer's browser test"

@@ -335,6 +335,8 @@ class Config:
 
     def __post_init__(self) -> None:
         _check("", self, {})
+        if self.method == "trbst" and self.train.w_mask_sdf > 0:
+            raise ValueError("train.w_mask_sdf: needs an SDF; method trbst has an occupancy field, use 0")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

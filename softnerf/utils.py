@@ -336,28 +336,42 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
     return torch.device(device)
 
 
-def _cpu_times(path: str = "/proc/stat") -> tuple[int, int, int] | None:
-    """(busy, total) jiffies summed over all CPUs since boot, and the number of CPUs, from /proc/stat;
-    None where it cannot be read (not Linux)."""
+def _cpu_times(path: str = "/proc/stat", cpus: set[int] | None = None) -> tuple[int, int, int] | None:
+    """(busy, total) jiffies since boot summed over the CPUs `cpus` (None: all), and their number, from
+    /proc/stat's per-CPU lines; None where it cannot be read (not Linux)."""
+    busy = total = n = 0
     try:
         with open(path) as fh:
-            lines = fh.read().splitlines()
-        fields = [int(v) for v in lines[0].split()[1:9]]  # user nice system idle iowait irq softirq steal
-        n_cpus = sum(1 for line in lines if line.startswith("cpu") and line[3:4].isdigit())
+            for line in fh:
+                name = line.split(maxsplit=1)[0] if line.strip() else ""
+                if not (name.startswith("cpu") and name[3:].isdigit()):
+                    continue
+                if cpus is not None and int(name[3:]) not in cpus:
+                    continue
+                fields = [int(v) for v in line.split()[1:9]]  # user nice system idle iowait irq softirq steal
+                busy, total, n = busy + sum(fields) - fields[3] - fields[4], total + sum(fields), n + 1
     except (OSError, ValueError, IndexError):
         return None
-    total = sum(fields)
-    return total - fields[3] - fields[4], total, max(1, n_cpus)
+    return (busy, total, n) if n else None
+
+
+def _affinity() -> set[int] | None:
+    try:
+        return set(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return None
 
 
 def busy_cores(interval: float = 0.25) -> float:
-    """How many cores other processes keep busy now: the machine's non-idle CPU time over `interval`
-    seconds (/proc/stat; this process sleeps meanwhile). Where /proc/stat cannot be read, the 1-minute
-    load average, which lags: it still counts a job that has just ended, such as an install."""
-    before = _cpu_times()
+    """How many of this process's cores (its CPU affinity) other processes keep busy now: their non-idle
+    time over `interval` seconds (/proc/stat; this process sleeps meanwhile). Where /proc/stat cannot be
+    read, the 1-minute load average, which lags: it still counts a job that has just ended, such as an
+    install."""
+    cpus = _affinity()
+    before = _cpu_times(cpus=cpus)
     if before is not None:
         time.sleep(interval)
-        after = _cpu_times()
+        after = _cpu_times(cpus=cpus)
         if after is not None and after[1] > before[1]:
             return (after[0] - before[0]) / (after[1] - before[1]) * after[2]
     try:
@@ -370,10 +384,8 @@ def idle_cores() -> int:
     """The cores this process may run on (its CPU affinity) less those other processes keep busy
     (`busy_cores`, rounded), at least 1: on a busy machine more threads than idle cores only contend with
     the other jobs for the same cores."""
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        cores = os.cpu_count() or 1
+    cpus = _affinity()
+    cores = len(cpus) if cpus else (os.cpu_count() or 1)
     return max(1, cores - round(busy_cores()))
 
 

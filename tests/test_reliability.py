@@ -848,7 +848,8 @@ def test_threads_zero_takes_the_idle_cores(monkeypatch, tmp_path):
     stat.write_text(
         "cpu  10 2 30 400 5 1 1 1 0 0\ncpu0 5 1 15 200 2 0 1 0 0 0\ncpu1 5 1 15 200 3 1 0 1 0 0\nintr 1\n"
     )
-    assert utils._cpu_times(str(stat)) == (45, 450, 2)  # busy = total - idle - iowait
+    assert utils._cpu_times(str(stat)) == (45, 450, 2)  # busy = total - idle - iowait, over cpu0 and cpu1
+    assert utils._cpu_times(str(stat), cpus={1}) == (23, 226, 1)  # this process's CPUs only
     assert utils._cpu_times(str(tmp_path / "missing")) is None
 
     monkeypatch.setattr(utils.os, "sched_getaffinity", lambda pid: {0, 1, 2, 3})
@@ -856,10 +857,10 @@ def test_threads_zero_takes_the_idle_cores(monkeypatch, tmp_path):
     # /proc/stat sampled twice, 400 jiffies apart on 4 CPUs: `busy` / 100 cores kept busy
     for busy, want in ((0, 4), (120, 3), (260, 1), (400, 1)):
         samples = iter([(1000, 5000, 4), (1000 + busy, 5400, 4)])
-        monkeypatch.setattr(utils, "_cpu_times", lambda samples=samples: next(samples))
+        monkeypatch.setattr(utils, "_cpu_times", lambda cpus=None, samples=samples: next(samples))
         assert utils.idle_cores() == want
     # no /proc/stat: the 1-minute load average
-    monkeypatch.setattr(utils, "_cpu_times", lambda: None)
+    monkeypatch.setattr(utils, "_cpu_times", lambda cpus=None: None)
     for load, want in ((0.0, 4), (1.2, 3), (2.6, 1), (9.0, 1)):
         monkeypatch.setattr(utils.os, "getloadavg", lambda load=load: (load, load, load))
         assert utils.idle_cores() == want

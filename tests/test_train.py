@@ -354,3 +354,10 @@ def test_training_with_the_box_error_map(tiny_data):
     assert (sampler.error_maps[refreshed] <= 1).all() and not torch.equal(
         sampler.error_maps[refreshed], torch.ones_like(sampler.error_maps[refreshed])
     )
+
+
+def test_the_sdf_silhouette_loss_is_refused_for_an_occupancy_method():
+    from softnerf.config import Config, TrainConfig
+
+    with pytest.raises(ValueError, match="train.w_mask_sdf"):
+        Config(method="trbst", train=TrainConfig(w_mask_sdf=0.1))

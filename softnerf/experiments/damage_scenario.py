@@ -273,9 +273,12 @@ def damage_command(
             scenario: its folder (default RUN/damage_scenario).
         iters: recovery iterations.
         eval_every: iterations between held-out evaluations during recovery.
-        threshold: damage is declared when new error / reference error exceeds this.
-        reference: the original dataset to compute the model's reference error on (default: the error
-            stored in the model for this measure, else the run's own dataset, RUN/dataset.json).
+        threshold: damage is declared when the ratio exceeds this: the larger of the excess and missing
+            parts' ratios to the reference's, or the ratio of the sums where the reference has no parts
+            (softnerf.tasks.damage.detection).
+        reference: the original dataset to compute the model's reference error on, on its held-out
+            configurations (its training views where it holds none out); default: the error stored in
+            the model for this measure, else the run's own dataset, RUN/dataset.json.
         measure: point: the mask at every N-th pixel (sensitive); block: block averages at the
             training's 1/N, which can use the error stored at the end of training (coarse).
         downsample: N (default: point: about 25 x 25 points per image; block: the training's N).
@@ -339,7 +342,7 @@ def damage_command(
     ref_error = stored_reference(model, measure, downsample)
     if ref is not None:
         ref_error = reference_error(
-            model, ref, views=views, measure=measure, downsample=downsample, progress=progress
+            model, ref, None, views, max_configs, measure, downsample, command_mapping, progress
         )
     result = recover(
         model, dataset, out, iters=iters, eval_every=eval_every, reference=ref_error,

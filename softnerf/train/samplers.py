@@ -138,7 +138,7 @@ class ConfigErrorSampler:
     The error is a configuration's, not an image's: with ~100 configurations x ~60 views and 8 images
     a step, an image is drawn a few times in a `fast` training, a configuration a few hundred times.
     Configurations not drawn yet keep the initial value 1 (the largest a mask error can be), so they are
-    drawn first."""
+    the likeliest to be drawn until they have been seen."""
 
     def __init__(self, configs: torch.Tensor, rate: float = 0.1):
         self.configs = configs.long()  # (n_images,) configuration id of each image
@@ -179,7 +179,8 @@ class BoxErrorPixelSampler(ErrorGuidedPixelSampler):
     pixels can be empty: it has no area and is never drawn). Otherwise as `ErrorGuidedPixelSampler`."""
 
     def __init__(self, boxes: torch.Tensor, height: int, width: int, blocks: int, floor: float = 1e-3):
-        super().__init__(boxes.shape[0], height, width, 1, floor)
+        # the parent's maps at N = max(height, width) are 1 x 1 blocks: replaced below, never full size
+        super().__init__(boxes.shape[0], height, width, max(height, width), floor)
         self.h = self.w = int(blocks)
         self.error_maps = torch.ones(boxes.shape[0], self.h, self.w)
         steps = torch.arange(self.h + 1, dtype=torch.float64) / self.h

@@ -227,7 +227,7 @@ class Trainer:
     # -- the training step -----------------------------------------------------------------------
     def sample_batch(self, it: int) -> dict[str, torch.Tensor]:
         t = self.tcfg
-        n_chosen = round(t.config_error_share * t.images_per_iter) if self.config_sampler is not None else 0
+        n_chosen = math.floor(t.config_error_share * t.images_per_iter + 0.5) if self.config_sampler else 0
         n_uniform_images = t.images_per_iter - n_chosen
         image_ids = torch.randint(0, len(self.data), (n_uniform_images,), generator=self.generator)
         if n_chosen:

@@ -47,7 +47,7 @@ from softnerf.experiments.planning_benchmark import Simulator, plan_and_check, p
 from softnerf.model import SelfModel
 from softnerf.robot import TrunkSpec, simulate_shape
 from softnerf.tasks.commands import run_dataset
-from softnerf.tasks.damage import detect, mask_errors, select_frames, stored_reference
+from softnerf.tasks.damage import damage_ratio, detect, mask_errors, select_frames, stored_reference
 from softnerf.tasks.planning import PlanConfig
 from softnerf.train.samplers import ErrorGuidedPixelSampler
 from softnerf.viewer.ui import UI, Control
@@ -415,7 +415,7 @@ class ViewerApp:
         self.last_plan: dict[str, Any] | None = None
         self.last_damage: Any = None
         self.checkpoint: Path | None = None
-        self._reference: float | None = None
+        self._reference: Any = None  # the reference error (a sum, or its (excess, missing) parts)
         self._shapes: OrderedDict[bytes, Any] = OrderedDict()
         self.controls: dict[str, Control] = {}
         self.sliders: list[Control] = []
@@ -856,37 +856,37 @@ class ViewerApp:
         if source == "the run's dataset":
             self._reference = report.reference_parts or report.reference_error
         frames = select_frames(data, None, s.damage_views, s.damage_configs)  # the frames `detect` used
-        errors = mask_errors(cached, data, frames)
+        errors = mask_errors(cached, data, frames, parts=True)  # (excess, missing) per image
         per_frame, seen = [], {c: 0 for c in errors}
         for f in frames:
             per_frame.append((f, errors[int(f.config)][seen[int(f.config)]]))
             seen[int(f.config)] += 1
-        views: dict[bytes, list[tuple[Any, float]]] = {}
+        views: dict[bytes, list[tuple[Any, tuple[float, float]]]] = {}
         for f, e in per_frame:
             views.setdefault(np.round(f.camera.c2w, 4).tobytes(), []).append((f, e))
         self.ui.remove("/damage")
-        ref = max(report.reference_error, 1e-12)
         rows = []
         for k, group in enumerate(views.values()):
             f0 = group[0][0]
-            err = float(np.mean([e for _, e in group]))
+            excess, missing = np.mean([e for _, e in group], axis=0)
+            ratio = damage_ratio(excess, missing, report.reference_error, report.reference_parts)
             cam = f0.camera
             self.ui.frustum(
                 f"/damage/view{k:03d}", opencv_pose(cam.c2w), vertical_fov(cam), cam.width / cam.height,
-                s.frustum_scale * 1.3, error_color(err / ref, report.threshold),
+                s.frustum_scale * 1.3, error_color(ratio, report.threshold),
             )  # fmt: skip
-            rows.append((err, k, len(group)))
+            rows.append((ratio, float(excess + missing), k, len(group)))
         verdict = "**DAMAGE DETECTED**" if report.damaged else "**no damage detected**"
         lines = [
             f"{verdict}: ratio {report.ratio:.2f} (threshold {report.threshold:.2f}); mask MSE "
             f"{report.new_error:.5f} on {report.frames} images vs reference {report.reference_error:.5f} "
-            f"({report.reference_source}). Frusta: the views, green (as on the original data) to red "
-            "(at the threshold).",
+            f"({report.reference_source}). Frusta: the views by the same ratio, green (as on the original "
+            "data) to red (at the threshold).",
             "",
-            "| view | images | mask MSE | / reference |",
+            "| view | images | mask MSE | ratio |",
             "|---|---|---|---|",
         ]
-        lines += [f"| {k} | {n} | {e:.5f} | {e / ref:.2f} |" for e, k, n in sorted(rows, reverse=True)[:12]]
+        lines += [f"| {k} | {n} | {e:.5f} | {r:.2f} |" for r, e, k, n in sorted(rows, reverse=True)[:12]]
         self.controls["damage_text"].set("\n".join(lines))
         self.last_damage = report
         self.damage_views = [{"view": k, "images": n, "mask_mse": e} for e, k, n in rows]

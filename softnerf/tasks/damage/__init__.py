@@ -1,7 +1,14 @@
 """Damage detection and recovery on a self-model (Sec. III-C of the paper): `measure` (mask errors, the
 reference error, 3D metrics), `detection` (`detect`), `recovery` (`recover`)."""
 
-from softnerf.tasks.damage.detection import DEFAULT_THRESHOLD, PART_FLOOR, DetectionReport, detect
+from softnerf.tasks.damage.detection import (
+    DEFAULT_THRESHOLD,
+    PART_FLOOR,
+    DetectionReport,
+    damage_ratio,
+    detect,
+    part_references,
+)
 from softnerf.tasks.damage.measure import (
     GRID_POINTS,
     frame_mask_error_parts,
@@ -37,6 +44,7 @@ __all__ = [
     "DetectionReport",
     "RecoveryResult",
     "commands_in_model_space",
+    "damage_ratio",
     "detect",
     "frame_mask_error_parts",
     "grid_pixels",
@@ -44,6 +52,7 @@ __all__ = [
     "map_cable_lengths",
     "mask_errors",
     "mean_error",
+    "part_references",
     "measure_n",
     "model_downsample",
     "plot_curve",

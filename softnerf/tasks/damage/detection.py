@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -129,6 +130,24 @@ def _ratio(new: float, ref: float) -> float:
     return new / ref if ref > 0 else (math.inf if new > 0 else 1.0)
 
 
+def part_references(reference: float, parts: tuple[float, float] | None) -> tuple[float, float] | None:
+    """The references the two parts are divided by: each part's own, at least PART_FLOOR of the sum."""
+    return (
+        None
+        if parts is None
+        else (max(parts[0], PART_FLOOR * reference), max(parts[1], PART_FLOOR * reference))
+    )
+
+
+def damage_ratio(excess: float, missing: float, reference: float, parts: tuple[float, float] | None) -> float:
+    """The detection statistic of an error (excess, missing) against a reference of sum `reference` and
+    parts `parts` (module docstring): the larger part ratio, or the ratio of the sums without parts."""
+    refs = part_references(reference, parts)
+    if refs is None:
+        return _ratio(excess + missing, reference)
+    return max(_ratio(excess, refs[0]), _ratio(missing, refs[1]))
+
+
 def detect(
     model: Any,
     dataset: Any,
@@ -186,8 +205,8 @@ def detect(
             )
         parts = stored_reference_parts(model, measure, downsample)
         source = "model.meta"
-    elif isinstance(reference, int | float | tuple | list):
-        values = [float(reference)] if isinstance(reference, int | float) else [float(v) for v in reference]
+    elif isinstance(reference, numbers.Real | np.ndarray | tuple | list):
+        values = [float(v) for v in np.atleast_1d(np.asarray(reference, dtype=np.float64)).reshape(-1)]
         if len(values) not in (1, 2) or not all(math.isfinite(v) and v >= 0 for v in values):
             raise ValueError(
                 f"reference: expected an error >= 0 or an (excess, missing) pair of them, got {reference!r}"
@@ -208,16 +227,10 @@ def detect(
     new_parts = mean_error(errs)
     new = sum(new_parts)
 
-    part_refs = None if parts is None else [max(v, PART_FLOOR * ref) for v in parts]
-
-    def statistic(excess: float, missing: float) -> float:
-        if part_refs is None:
-            return _ratio(excess + missing, ref)
-        return max(_ratio(excess, part_refs[0]), _ratio(missing, part_refs[1]))
-
-    ratio = statistic(*new_parts)
+    part_refs = part_references(ref, parts)
+    ratio = damage_ratio(*new_parts, ref, parts)
     per_config = {c: float(np.mean([sum(e) for e in v])) for c, v in errs.items()}
-    per_config_ratio = [statistic(*np.mean(np.asarray(v), axis=0)) for v in errs.values()]
+    per_config_ratio = [damage_ratio(*np.mean(np.asarray(v), axis=0), ref, parts) for v in errs.values()]
     flagged = float(np.mean([r > threshold for r in per_config_ratio]))
     shape: dict[str, Any] = {}
     if mesh_configs > 0 and hasattr(model, "mesh"):

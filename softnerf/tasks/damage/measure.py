@@ -228,17 +228,20 @@ def store_reference(
     measure: Measure = "point",
     downsample: int | None = None,
     data: str | Path = "",
-    split: str = "train",
+    split: str | None = None,
 ) -> None:
     """Keep a reference error measured on the model's original data (`reference_error`, on the split
-    `split` of the dataset `data`; a float, or its (excess, missing) parts) in
+    `split` of the dataset `data`, recorded as given; a float, or its (excess, missing) parts) in
     model.meta["detection_reference"]; later `detect(model, new, reference=None)` uses it. Save the model
     to keep it on disk."""
-    parts = None if isinstance(error, int | float) else [float(error[0]), float(error[1])]
+    values = np.atleast_1d(np.asarray(error, dtype=np.float64)).reshape(-1)
+    if values.size not in (1, 2):
+        raise ValueError(f"error: expected an error or an (excess, missing) pair, got {error!r}")
+    parts = None if values.size == 1 else [float(values[0]), float(values[1])]
     model.meta["detection_reference"] = {
         "measure": measure,
         "downsample": downsample,
-        "error": float(error) if parts is None else sum(parts),
+        "error": float(values.sum()),
         "parts": parts,
         "data": str(data),
         "split": split,

@@ -218,8 +218,10 @@ def recover(
         overwrite: allow an existing non-empty `out`.
         progress: progress bars.
 
-    The recovered model's meta gets "detection_reference": its error on the new training data by the
-    measure, so that `detect(recovered, later_data)` needs no reference dataset.
+    The recovered model's meta gets "detection_reference": its error (with its excess and missing parts)
+    on the new data's held-out configurations by the measure, so that `detect(recovered, later_data)`
+    needs no reference dataset. Where the data had no test split, those configurations were drawn with
+    `heldout_fraction` and `seed` (recorded in meta["recovery"]).
 
     Raises:
         FileExistsError: `out` exists and is not empty (without overwrite).
@@ -267,6 +269,8 @@ def recover(
         "iterations": trainer.iteration,
         "train_seconds": round(trainer.elapsed, 2),
         "command_mapping": command_mapping,
+        "heldout_fraction": heldout_fraction,
+        "seed": seed,
         "original_meta": {k: v for k, v in model.meta.items() if k != "recovery"},
     }
     plot_curve(out / "curve.png", curve, reference, title=f"recovery on {Path(dataset.root).name}")
