@@ -889,7 +889,7 @@ class ViewerApp:
         lines += [f"| {k} | {n} | {e:.5f} | {r:.2f} |" for r, e, k, n in sorted(rows, reverse=True)[:12]]
         self.controls["damage_text"].set("\n".join(lines))
         self.last_damage = report
-        self.damage_views = [{"view": k, "images": n, "mask_mse": e} for e, k, n in rows]
+        self.damage_views = [{"view": k, "images": n, "mask_mse": e, "ratio": r} for r, e, k, n in rows]
         return report
 
     def reload(self) -> Path:
