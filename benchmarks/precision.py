@@ -10,7 +10,8 @@ Rows (each a config made from the `fast` preset, trained with `--iters` and its 
 - `config_error`: `fast` with half of each step's images drawn by their configuration's mask error;
 - `mask_sdf`: `fast` with the silhouette loss on each ray's smallest SDF (`train.w_mask_sdf` 0.1);
 - `deformation`: `fast` with the cable-conditioned warp into a canonical body (`field.deformation`);
-- `box_error_map`: `fast` with the error maps on the silhouette's box, 8 x 8 blocks (`train.error_map`).
+- `box_error_map`: `fast` with the error maps on the silhouette's box, 8 x 8 blocks (`train.error_map`);
+- `cable_jitter`: `fast` with noise of 5 % of the range on each image's cable lengths (`train.cable_jitter`).
 
 Each row trains in its own process (`softnerf train`, one thread unless `--threads`), then
 `softnerf eval` meshes every test configuration at `--resolution`^3 and scores it
@@ -40,6 +41,7 @@ ROWS = {
     "mask_sdf": ["--train.w-mask-sdf", "0.1"],
     "deformation": ["--field.deformation"],
     "box_error_map": ["--train.error-map", "box"],
+    "cable_jitter": ["--train.cable-jitter", "0.05"],
 }  # fmt: skip
 # (metric key, statistic, label, goal, direction) of the goal table
 GOALS = [

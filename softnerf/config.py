@@ -283,6 +283,9 @@ class TrainConfig:
     # running mask error (train.samplers.ConfigErrorSampler), with that mean's weight for a new image
     config_error_share: float = 0.0
     config_error_rate: float = 0.1
+    # ours, 0 in the paper's preset: Gaussian noise on each image's cable lengths, this std times each
+    # cable's range, a new draw every step (Trainer.jittered_cables)
+    cable_jitter: float = 0.0
     # TRBST's released trainer (train.py): uniform rays from the image's centre half in the first
     # iterations (0: never), and Adam's second-moment decay (ours 0.99, PyTorch's and theirs 0.999)
     center_crop_iters: int = 0
@@ -307,7 +310,7 @@ class TrainConfig:
                 "threads")},
             **{k: (_positive, "a number > 0") for k in ("lr", "lr_mlp", "fd_eps")},
             **{k: (_non_negative, "a number >= 0") for k in (
-                "w_color", "w_eikonal", "w_mask", "w_mask_sdf", "error_floor")},
+                "w_color", "w_eikonal", "w_mask", "w_mask_sdf", "error_floor", "cable_jitter")},
             "lr_final_ratio": (lambda v: isinstance(v, int | float) and 0 <= v <= 1, "a number in [0, 1]"),
             "n_error_rays": (lambda v: isinstance(v, int) and 0 <= v <= self.rays_per_image,
                              f"an integer in 0..rays_per_image ({self.rays_per_image})"),

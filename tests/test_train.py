@@ -361,3 +361,19 @@ def test_the_sdf_silhouette_loss_is_refused_for_an_occupancy_method():
 
     with pytest.raises(ValueError, match="train.w_mask_sdf"):
         Config(method="trbst", train=TrainConfig(w_mask_sdf=0.1))
+
+
+def test_cable_jitter_moves_each_image_by_one_draw(tiny_data):
+    cfg = _cfg(iters=1)
+    trainer = Trainer(cfg, load_dataset(tiny_data), device="cpu", progress=False)
+    img = torch.tensor([0, 0, 3, 3, 3, 0])
+    torch.testing.assert_close(trainer.jittered_cables(img), trainer.data.cable_lengths[img])  # off
+    trainer.tcfg.cable_jitter = 0.05
+    cables = trainer.jittered_cables(img)
+    offset = (cables - trainer.data.cable_lengths[img]) / trainer.cable_span
+    assert torch.equal(offset[0], offset[1]) and torch.equal(offset[0], offset[5])  # one draw per image
+    assert torch.equal(offset[2], offset[4]) and not torch.equal(offset[0], offset[2])
+    # the draws' spread is the asked share of the range (one draw per image and cable)
+    ids = torch.arange(len(trainer.data))
+    share = (trainer.jittered_cables(ids) - trainer.data.cable_lengths[ids]) / trainer.cable_span
+    assert 0.035 < float(share.std()) < 0.065

@@ -158,6 +158,8 @@ class Trainer:
             )
         self.model = model
         self.net = model.net.to(self.device)
+        span = np.asarray(model.cable_length_range, dtype=np.float64)
+        self.cable_span = torch.tensor(span[:, 1] - span[:, 0], dtype=torch.float32)
         if fresh:
             self.init_background()
         self.generator = torch.Generator().manual_seed(self.tcfg.seed)
@@ -252,9 +254,20 @@ class Trainer:
             "rays_d": rays_d.to(dev),
             "rgb": (self.data.rgb[img, row, col].float() / 255.0).to(dev),
             "mask": self.data.mask[img, row, col].float().to(dev),
-            "cables": self.data.cable_lengths[img].to(dev),
+            "cables": self.jittered_cables(img).to(dev),
             "image": img,  # on the host: which image each ray is from
         }
+
+    def jittered_cables(self, img: torch.Tensor) -> torch.Tensor:
+        """The cable lengths of each ray's image; with `train.cable_jitter`, plus one Gaussian draw per
+        image and step of that standard deviation times each cable's range (ours, 0 in the paper): the
+        shape is then asked to vary smoothly between the training settings."""
+        cables = self.data.cable_lengths[img]
+        if self.tcfg.cable_jitter <= 0:
+            return cables
+        images, inverse = torch.unique(img, return_inverse=True)
+        noise = torch.randn(len(images), cables.shape[1], generator=self.generator)
+        return cables + noise[inverse] * self.tcfg.cable_jitter * self.cable_span
 
     def step(self) -> StepStats:
         it, t = self.iteration, self.tcfg
