@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import torch
 
-from softnerf.data.blocks import block_area, block_average, block_centres, block_grid
+from softnerf.data.blocks import block_average, block_centres, block_grid
 
 
 class UniformPixelSampler:
@@ -103,22 +103,27 @@ class ErrorGuidedPixelSampler:
     def sample(self, image_ids: torch.Tensor, n: int, generator: torch.Generator) -> torch.Tensor:
         """-> (len(image_ids) * n, 3) rows of (image, column, row) drawn from each image's PDF."""
         B = image_ids.shape[0]
+        col_edges, row_edges = self._block_edges(image_ids)
+        widths, heights = col_edges[:, 1:] - col_edges[:, :-1], row_edges[:, 1:] - row_edges[:, :-1]
+        # blocks differ in size (at the border, or in a box): weight each block's PDF mass by its pixels
+        area = (heights[:, :, None] * widths[:, None, :]).reshape(B, -1).float()
         err = self.error_maps[image_ids].reshape(B, -1) + self.floor
-        # blocks at the border are smaller: weight each block's PDF mass by its pixel count
-        block = torch.multinomial(
-            err * self._block_area().reshape(1, -1), n, replacement=True, generator=generator
-        )
+        block = torch.multinomial(err * area, n, replacement=True, generator=generator)
         by, bx = block // self.w, block % self.w
-        r0, c0 = by * self.N, bx * self.N
-        bh = (self.height - r0).clamp(max=self.N)
-        bw = (self.width - c0).clamp(max=self.N)
-        rows = r0 + (torch.rand(B, n, generator=generator) * bh).long()
-        cols = c0 + (torch.rand(B, n, generator=generator) * bw).long()
+        rows = (
+            row_edges.gather(1, by) + (torch.rand(B, n, generator=generator) * heights.gather(1, by)).long()
+        )
+        cols = col_edges.gather(1, bx) + (torch.rand(B, n, generator=generator) * widths.gather(1, bx)).long()
         ids = image_ids[:, None].expand(B, n)
         return torch.stack([ids, cols, rows], dim=-1).reshape(-1, 3)
 
-    def _block_area(self) -> torch.Tensor:
-        return block_area(self.height, self.width, self.N)
+    def _block_edges(self, image_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Pixel edges of the blocks' columns (len, w + 1) and rows (len, h + 1) in these images: every
+        N pixels, the last block cut by the image's border."""
+        cols = (torch.arange(self.w + 1) * self.N).clamp(max=self.width)
+        rows = (torch.arange(self.h + 1) * self.N).clamp(max=self.height)
+        B = image_ids.shape[0]
+        return cols.expand(B, -1), rows.expand(B, -1)
 
     def state_dict(self) -> dict:
         return {"error_maps": self.error_maps.clone(), "updated_at": self.updated_at.clone()}
@@ -141,11 +146,10 @@ class ConfigErrorSampler:
     the likeliest to be drawn until they have been seen."""
 
     def __init__(self, configs: torch.Tensor, rate: float = 0.1):
-        self.configs = configs.long()  # (n_images,) configuration id of each image
-        ids, self.config_of_image = torch.unique(self.configs, return_inverse=True)
-        self.config_ids = ids
-        self.images_of = [torch.nonzero(self.config_of_image == k)[:, 0] for k in range(len(ids))]
-        self.error = torch.ones(len(ids))  # per configuration, in the order of config_ids
+        # configs: (n_images,) configuration id of each image
+        self.config_ids, self.config_of_image = torch.unique(configs.long(), return_inverse=True)
+        self.images_of = [torch.nonzero(self.config_of_image == k)[:, 0] for k in range(len(self.config_ids))]
+        self.error = torch.ones(len(self.config_ids))  # per configuration, in the order of config_ids
         self.rate = rate
 
     def update(self, image_ids: torch.Tensor, ray_errors: torch.Tensor) -> None:
@@ -176,7 +180,8 @@ class ConfigErrorSampler:
 class BoxErrorPixelSampler(ErrorGuidedPixelSampler):
     """The error map over each image's grown silhouette box (`SilhouetteBoxSampler.boxes`): B x B blocks
     whose edges are the box's split into B near-equal integer parts (a block of a box narrower than B
-    pixels can be empty: it has no area and is never drawn). Otherwise as `ErrorGuidedPixelSampler`."""
+    pixels can be empty: it has no area and is never drawn). Drawn as `ErrorGuidedPixelSampler` draws,
+    from these edges."""
 
     def __init__(self, boxes: torch.Tensor, height: int, width: int, blocks: int, floor: float = 1e-3):
         # the parent's maps at N = max(height, width) are 1 x 1 blocks: replaced below, never full size
@@ -188,10 +193,8 @@ class BoxErrorPixelSampler(ErrorGuidedPixelSampler):
         self.col_edges = (c0[:, None] + steps * (c1 - c0)[:, None]).round().long()  # (n, B + 1)
         self.row_edges = (r0[:, None] + steps * (r1 - r0)[:, None]).round().long()
 
-    def _sizes(self, image_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Block widths (len, B) and heights (len, B) of these images."""
-        cols, rows = self.col_edges[image_ids], self.row_edges[image_ids]
-        return cols[:, 1:] - cols[:, :-1], rows[:, 1:] - rows[:, :-1]
+    def _block_edges(self, image_ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.col_edges[image_ids], self.row_edges[image_ids]
 
     def block_pixels(self, image_id: int = 0) -> torch.Tensor:
         """(B * B, 2) pixel coordinates (column, row) of image `image_id`'s block centres, row-major."""
@@ -211,18 +214,3 @@ class BoxErrorPixelSampler(ErrorGuidedPixelSampler):
         total = integral[r1, c1] - integral[r0, c1] - integral[r1, c0] + integral[r0, c0]
         area = ((r1 - r0) * (c1 - c0)).double()
         return torch.where(area > 0, total / area.clamp(min=1), torch.zeros_like(total)).float()
-
-    def sample(self, image_ids: torch.Tensor, n: int, generator: torch.Generator) -> torch.Tensor:
-        """-> (len(image_ids) * n, 3) rows of (image, column, row) drawn from each image's box PDF."""
-        B = image_ids.shape[0]
-        widths, heights = self._sizes(image_ids)
-        area = (heights[:, :, None] * widths[:, None, :]).reshape(B, -1).float()
-        err = self.error_maps[image_ids].reshape(B, -1) + self.floor
-        block = torch.multinomial(err * area, n, replacement=True, generator=generator)
-        by, bx = block // self.w, block % self.w
-        r0 = self.row_edges[image_ids].gather(1, by)
-        c0 = self.col_edges[image_ids].gather(1, bx)
-        rows = r0 + (torch.rand(B, n, generator=generator) * heights.gather(1, by)).long()
-        cols = c0 + (torch.rand(B, n, generator=generator) * widths.gather(1, bx)).long()
-        ids = image_ids[:, None].expand(B, n)
-        return torch.stack([ids, cols, rows], dim=-1).reshape(-1, 3)
