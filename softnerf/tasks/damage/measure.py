@@ -174,16 +174,21 @@ def heldout_split(dataset: Any) -> str:
     return "test" if any(f.split == "test" and f.mask_path is not None for f in dataset.frames) else "train"
 
 
+def _stored_record(model: Any, measure: Measure, downsample: int | None) -> dict[str, Any]:
+    """model.meta["detection_reference"] (`store_reference`) if it was measured this way, else {}."""
+    rec = (getattr(model, "meta", None) or {}).get("detection_reference") or {}
+    return rec if rec.get("measure") == measure and rec.get("downsample") == downsample else {}
+
+
 def stored_reference(model: Any, measure: Measure = "point", downsample: int | None = None) -> float | None:
     """The model's own error on its original data stored in `model.meta` for this measure, or None:
     meta["detection_reference"] (`store_reference`), or for "block" at the training's N the error
     stored at the end of training (meta["train_error"]["mask_mse_down"])."""
-    meta = getattr(model, "meta", None) or {}
-    rec = meta.get("detection_reference") or {}
-    if rec.get("measure") == measure and rec.get("downsample") == downsample and rec.get("error") is not None:
+    rec = _stored_record(model, measure, downsample)
+    if rec.get("error") is not None:
         return float(rec["error"])
     if measure == "block" and downsample in (None, model_downsample(model)):
-        value = meta.get("train_error", {}).get("mask_mse_down")
+        value = (getattr(model, "meta", None) or {}).get("train_error", {}).get("mask_mse_down")
         if value is not None and math.isfinite(float(value)):
             return float(value)
     return None
@@ -193,11 +198,8 @@ def stored_reference_parts(
     model: Any, measure: Measure = "point", downsample: int | None = None
 ) -> tuple[float, float] | None:
     """The (excess, missing) of `stored_reference`, where `store_reference` kept them; else None."""
-    rec = (getattr(model, "meta", None) or {}).get("detection_reference") or {}
-    if rec.get("measure") == measure and rec.get("downsample") == downsample and rec.get("parts") is not None:
-        excess, missing = rec["parts"]
-        return float(excess), float(missing)
-    return None
+    parts = _stored_record(model, measure, downsample).get("parts")
+    return None if parts is None else (float(parts[0]), float(parts[1]))
 
 
 def reference_error(
