@@ -34,6 +34,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
+from softnerf import utils
 from softnerf.cli import main
 from softnerf.config import tiny
 from softnerf.data import Camera, DatasetError, DatasetWriter, load_dataset, simulate_dataset
@@ -62,7 +63,10 @@ def _cfg(iters: int = 12):
 
 def _child(fault: str, fn, args, kwargs) -> None:
     os.environ["SOFTNERF_FAULT"] = fault
-    torch.set_num_threads(1)  # no OpenMP pool to inherit half of across the fork
+    # no OpenMP pool to inherit half of across the fork: one thread, also where a training's
+    # `train.threads 0` would take the idle cores (on an idle machine, more than one)
+    torch.set_num_threads(1)
+    utils.idle_cores = lambda: 1
     fn(*args, **kwargs)
 
 
