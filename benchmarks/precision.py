@@ -10,6 +10,8 @@ Rows (each a config made from the `fast` preset, trained with `--iters` and its 
 - `config_error`: `fast` with half of each step's images drawn by their configuration's mask error;
 - `mask_sdf`: `fast` with the silhouette loss on each ray's smallest SDF (`train.w_mask_sdf` 0.1);
 - `deformation`: `fast` with the cable-conditioned warp into a canonical body (`field.deformation`);
+- `warp_only`: the same warp, with F_k no longer concatenated to the grid features, so the cables act
+  only through the warp (`field.no-kinematic-concat`);
 - `box_error_map`: `fast` with the error maps on the silhouette's box, 8 x 8 blocks (`train.error_map`);
 - `cable_jitter`: `fast` with noise of 5 % of the range on each image's cable lengths (`train.cable_jitter`).
 
@@ -40,6 +42,7 @@ ROWS = {
     "config_error": ["--train.config-error-share", "0.5"],
     "mask_sdf": ["--train.w-mask-sdf", "0.1"],
     "deformation": ["--field.deformation"],
+    "warp_only": ["--field.deformation", "--field.no-kinematic-concat"],
     "box_error_map": ["--train.error-map", "box"],
     "cable_jitter": ["--train.cable-jitter", "0.05"],
 }  # fmt: skip
