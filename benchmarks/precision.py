@@ -12,6 +12,8 @@ Rows (each a config made from the `fast` preset, trained with `--iters` and its 
 - `deformation`: `fast` with the cable-conditioned warp into a canonical body (`field.deformation`);
 - `warp_only`: the same warp, with F_k no longer concatenated to the grid features, so the cables act
   only through the warp (`field.no-kinematic-concat`);
+- `backbone`: `fast` with each point unbent along a cable-driven centre line of constant-curvature
+  arcs (`field.backbone`, model.backbone); `backbone_only`: the same with no F_k at the decoder;
 - `box_error_map`: `fast` with the error maps on the silhouette's box, 8 x 8 blocks (`train.error_map`);
 - `cable_jitter`: `fast` with noise of 5 % of the range on each image's cable lengths (`train.cable_jitter`).
 
@@ -43,6 +45,8 @@ ROWS = {
     "mask_sdf": ["--train.w-mask-sdf", "0.1"],
     "deformation": ["--field.deformation"],
     "warp_only": ["--field.deformation", "--field.no-kinematic-concat"],
+    "backbone": ["--field.backbone"],
+    "backbone_only": ["--field.backbone", "--field.no-kinematic-concat"],
     "box_error_map": ["--train.error-map", "box"],
     "cable_jitter": ["--train.cable-jitter", "0.05"],
 }  # fmt: skip

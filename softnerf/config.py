@@ -104,18 +104,29 @@ class FieldConfig:
     deform_width: int = 64
     deform_depth: int = 3
     deform_frequencies: int = 4  # of gamma(x), the warp's positional encoding
+    # Ours, off in the presets: unbend each point along a learned centre line (a chain of
+    # `backbone_segments` constant-curvature arcs whose curvatures an MLP reads from the cables) into a
+    # straight canonical trunk before the grid (model.backbone.BackboneWarp); its base pose and length
+    # start from the training masks' visual hull
+    backbone: bool = False
+    backbone_segments: int = 6
+    backbone_width: int = 64
+    backbone_depth: int = 3
 
     def __post_init__(self) -> None:
-        if not (self.deformation or self.kinematic_concat):
+        if not (self.deformation or self.backbone or self.kinematic_concat):
             raise ValueError(
-                "field.kinematic_concat: False needs field.deformation: True (the field would not see "
-                "the cables at all)"
+                "field.kinematic_concat: False needs field.deformation or field.backbone: True (the field "
+                "would not see the cables at all)"
             )
+        if self.deformation and self.backbone:
+            raise ValueError("field.deformation and field.backbone: choose one warp, not both")
         _check("field.", self, {
             **{k: (_at_least(1), "an integer >= 1") for k in (
-                "kinematic_width", "kinematic_features", "sdf_width", "color_width", "deform_width")},
+                "kinematic_width", "kinematic_features", "sdf_width", "color_width", "deform_width",
+                "backbone_segments", "backbone_width")},
             **{k: (_at_least(2), "an integer >= 2") for k in (
-                "kinematic_depth", "sdf_depth", "color_depth", "deform_depth")},
+                "kinematic_depth", "sdf_depth", "color_depth", "deform_depth", "backbone_depth")},
             "deform_frequencies": (_at_least(0), "an integer >= 0"),
             "geo_features": (_at_least(0), "an integer >= 0"),
             "init_radius": (_positive, "a number > 0"),

@@ -14,6 +14,7 @@ from torch import nn
 
 from softnerf.config import FieldConfig
 from softnerf.model.activations import Softplus
+from softnerf.model.backbone import BackboneWarp
 from softnerf.model.encoders import PositionalEncoding, make_hash_grid
 
 INFERENCE_ROWS = 16384  # points per block of a query without autograd (its activations fit in cache)
@@ -95,7 +96,8 @@ class KinematicSDFField(nn.Module):
     c = D_gamma(p, v, h) (Eq. 5), and the NeuS sharpness s of Phi_s (Eq. 6).
 
     With `cfg.deformation`, the grid and the decoder see the canonical point x_c = x + Delta(x, F_k)
-    instead of x, and with `cfg.kinematic_concat` off the decoder no longer sees F_k: the cables then
+    instead of x; with `cfg.backbone`, the point unbent along the cables' centre line
+    (model.backbone). With `cfg.kinematic_concat` off the decoder no longer sees F_k: the cables then
     act only through the warp."""
 
     def __init__(self, cfg: FieldConfig, num_cables: int):
@@ -111,6 +113,12 @@ class KinematicSDFField(nn.Module):
             self.deformation = DeformationField(
                 num_cables, cfg.deform_width, cfg.deform_depth, cfg.deform_frequencies
             )
+        self.backbone = None
+        if cfg.backbone:
+            dims = [num_cables] + [cfg.backbone_width] * (cfg.backbone_depth - 1) + [3 * cfg.backbone_segments]
+            mlp = _mlp(dims, activation=lambda: nn.Softplus(beta=10))
+            _he_init(mlp)
+            self.backbone = BackboneWarp(mlp, cfg.backbone_segments)
         xyz_dim = 3 if cfg.include_xyz else 0
         in_dim = xyz_dim + self.hash_grid.output_dim + (cfg.kinematic_features if cfg.kinematic_concat else 0)
         s_dims = [in_dim] + [cfg.sdf_width] * (cfg.sdf_depth - 1) + [1 + cfg.geo_features]
@@ -164,12 +172,24 @@ class KinematicSDFField(nn.Module):
         return torch.exp(self.variance * 10.0).clamp(1e-6, 1e6)
 
     def kinematic_features(self, cables_normalized: torch.Tensor) -> torch.Tensor:
-        """(B, C) normalised cable lengths -> F_k: (B, K); with the deformation field, (B, K + C): F_k
-        followed by the normalised lengths, which the warp reads."""
+        """(B, C) normalised cable lengths -> F_k: (B, K); with a warp, F_k followed by what the warp
+        reads: the normalised lengths (deformation field, (B, K + C)) or the backbone's arcs (backbone,
+        (B, K + S * 15), computed once per cable setting rather than per point)."""
         f_k = self.kinematic_encoder(cables_normalized)
         if self.deformation is not None:
             f_k = torch.cat([f_k, cables_normalized], dim=-1)
+        elif self.backbone is not None:
+            f_k = torch.cat([f_k, self.backbone.kinematics(cables_normalized)], dim=-1)
         return f_k
+
+    def warp(self, x: torch.Tensor, f_k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The canonical point of x (the point itself without a warp) and F_k without the warp's part."""
+        n_kin = self.cfg.kinematic_features
+        if self.deformation is not None:
+            return x + self.deformation(x, f_k[:, n_kin:].expand(x.shape[0], -1)), f_k[:, :n_kin]
+        if self.backbone is not None:
+            return self.backbone(x, f_k[:, n_kin:]), f_k[:, :n_kin]
+        return x, f_k
 
     def sdf_and_features(self, x: torch.Tensor, f_k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """x: (N, 3) normalised points, f_k: (N, K) -> SDF (N,) in normalised units, h (N, G).
@@ -178,9 +198,7 @@ class KinematicSDFField(nn.Module):
         `_sdf_and_features_inference`."""
         if not torch.is_grad_enabled():
             return self._sdf_and_features_inference(x, f_k)
-        if self.deformation is not None:
-            f_k, cables = f_k[:, : self.cfg.kinematic_features], f_k[:, self.cfg.kinematic_features :]
-            x = x + self.deformation(x, cables)
+        x, f_k = self.warp(x, f_k)
         f_g = self.hash_grid((x + 1.0) * 0.5)
         out = self.sdf_decoder(self._decoder_input(x, f_g, f_k))
         return out[:, 0], out[:, 1:]
@@ -207,8 +225,7 @@ class KinematicSDFField(nn.Module):
         for i in range(0, x.shape[0], INFERENCE_ROWS):
             xi = x[i : i + INFERENCE_ROWS]
             fi = f_k[:1] if shared else f_k[i : i + INFERENCE_ROWS]
-            if self.deformation is not None:
-                xi = xi + self.deformation(xi, fi[:, n_kin:].expand(xi.shape[0], -1))
+            xi, _ = self.warp(xi, fi)
             if shared_bias is not None:
                 h = torch.addmm(shared_bias, self.hash_grid((xi + 1.0) * 0.5), w_grid.t())
             else:

@@ -44,6 +44,7 @@ from softnerf.config import Config
 from softnerf.data import load_dataset
 from softnerf.data.dataset import transforms_fingerprint
 from softnerf.data.labelled import configs_with_meshes, labelled_points
+from softnerf.model.backbone import estimate_backbone
 from softnerf.model.losses import psnr
 from softnerf.model.methods import RayOptions
 from softnerf.model.selfmodel import SelfModel
@@ -162,6 +163,7 @@ class Trainer:
         self.cable_span = torch.tensor(span[:, 1] - span[:, 0], dtype=torch.float32)
         if fresh:
             self.init_background()
+            self.init_backbone()
         self.generator = torch.Generator().manual_seed(self.tcfg.seed)
         self.uniform = UniformPixelSampler(self.data.height, self.data.width)
         t = self.tcfg
@@ -206,6 +208,20 @@ class Trainer:
         if bool(outside.any()):
             mean = self.data.rgb[:64][outside].float().mean(dim=0) / 255.0
             self.net.background.copy_(torch.logit(mean.clamp(0.02, 0.98)))
+
+    def init_backbone(self) -> None:
+        """Place a backbone warp's straight centre line on the trunk the training masks show
+        (`model.backbone.estimate_backbone`), in the normalised scene frame."""
+        backbone = getattr(self.net.field, "backbone", None)
+        if backbone is None:
+            return
+        base, axis, length = estimate_backbone(
+            self.data.c2w.numpy(), self.data.intrinsics.numpy(), self.data.mask, self.data.configs.numpy(),
+            self.model.scene_box, seed=self.tcfg.seed,
+        )  # fmt: skip
+        norm = self.net.norm
+        base_n = norm.points(torch.as_tensor(base, dtype=torch.float32, device=norm.center.device))
+        backbone.place(base_n.cpu().numpy(), axis, 1.1 * length / float(norm.scale))  # a bent body reaches less far than its length
 
     # -- schedules -------------------------------------------------------------------------------
     def lr_factor(self, it: int) -> float:
