@@ -377,8 +377,11 @@ def test_deformation_only_field_needs_the_warp():
 
 @pytest.mark.parametrize(
     "changes",
-    [{}, {"include_xyz": False}, {"deformation": True}, {"deformation": True, "kinematic_concat": False}],
-    ids=["paper", "no-xyz", "deformation", "warp-only"],
+    [
+        {}, {"include_xyz": False}, {"deformation": True}, {"deformation": True, "kinematic_concat": False},
+        {"backbone": True}, {"backbone": True, "kinematic_concat": False},
+    ],
+    ids=["paper", "no-xyz", "deformation", "warp-only", "backbone", "backbone-only"],
 )
 def test_inference_query_equals_the_training_graph(changes, monkeypatch):
     """The no-autograd path (blocks of rows, the decoder's first layer in parts, a shared F_k computed

@@ -156,14 +156,15 @@ class BackboneWarp(nn.Module):
 
     @staticmethod
     def _offset(x: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x (N, 1, 3) and arcs rows (N or 1, A, ROW) -> the arclength s* (N, A) of each arc's nearest
-        point and the offset d (N, A, 3) in the arc's frame there."""
-        start, frame = rows[..., 0:3], rows[..., 3:12].reshape(*rows.shape[:-1], 3, 3)
-        kappa, length = rows[..., 12:14], rows[..., 14]
-        y = ((x - start)[..., :, None] * frame).sum(-2)  # R_k^T (x - P_k)
-        k2 = (kappa * kappa).sum(-1)
-        w = 1.0 - (kappa * y[..., :2]).sum(-1)
-        a = y[..., 2]
+        """x (N, 3) and arc rows (N or 1, A, ROW) -> the arclength s* (N, A) of each arc's nearest point
+        and the offset d (3, N, A) in the arc's frame there. Written per component on contiguous (N, A)
+        slabs: the strided views of the rows made every operation several times slower."""
+        c = rows.movedim(-1, 0).contiguous()  # (ROW, N or 1, A)
+        v = [x[:, i : i + 1] - c[i] for i in range(3)]  # x - P_k
+        y0, y1, a = (v[0] * c[3 + j] + v[1] * c[6 + j] + v[2] * c[9 + j] for j in range(3))  # R_k^T (x - P_k)
+        ku, kv, length = c[12], c[13], c[14]
+        k2 = ku * ku + kv * kv
+        w = 1.0 - ku * y0 - kv * y1
         # s* = atan2(|kappa| a, w) / |kappa|: near the arc (w > 1/2) as (a / w) atanc(kappa^2 a^2 / w^2)
         near = w > 0.5
         w_near = torch.where(near, w, torch.ones_like(w))
@@ -171,27 +172,40 @@ class BackboneWarp(nn.Module):
         s_near = a / w_near * _atanc(k2 * a * a / (w_near * w_near))
         s_far = torch.atan2(k_far * a, w) / k_far
         s = torch.minimum(torch.where(near, s_near, s_far).clamp_min(0.0), length)
-        point, omega = arc_point(kappa, s)
-        return s, rotate(-omega, y - point)  # R(s)^T (y - c(s))
+        theta2 = k2 * s * s
+        b = s * s * _versinc(theta2)
+        e0, e1, e2 = y0 - ku * b, y1 - kv * b, a - s * _sinc(theta2)  # y - c(s*)
+        # R(s*)^T e = exp(-s [omega]x) e by Rodrigues, -s omega = (kv s, -ku s, 0)
+        o0, o1 = kv * s, -ku * s
+        c0, c1, c2 = o1 * e2, -o0 * e2, o0 * e1 - o1 * e0
+        sinc, versinc = _sinc(theta2), _versinc(theta2)
+        d = torch.stack(
+            [
+                e0 + sinc * c0 + versinc * (o1 * c2),
+                e1 + sinc * c1 - versinc * (o0 * c2),
+                e2 + sinc * c2 + versinc * (o0 * c1 - o1 * c0),
+            ]
+        )
+        return s, d
 
     def forward(self, x: torch.Tensor, backbone: torch.Tensor) -> torch.Tensor:
         """x (N, 3), backbone (N, S * ROW) or (1, S * ROW) -> the unbent points (N, 3)."""
         rows = backbone.view(backbone.shape[0], self.segments, self.ROW)
         with torch.no_grad():  # which arc is nearest (a choice, no gradient), then that arc alone
-            s, d = self._offset(x.detach()[:, None, :], rows.detach())
-            best = (d * d).sum(-1).argmin(dim=1, keepdim=True)  # (N, 1)
+            s, d = self._offset(x.detach(), rows.detach())
+            best = (d * d).sum(0).argmin(dim=1, keepdim=True)  # (N, 1)
         arc = rows.expand(x.shape[0], -1, -1).gather(1, best[..., None].expand(-1, 1, self.ROW))
         if torch.is_grad_enabled():
-            s, d = self._offset(x[:, None, :], arc)
-            s, d = s[:, 0], d[:, 0]
+            s, d = self._offset(x, arc)
+            s, d = s[:, 0], d[:, :, 0]
         else:
-            s, d = s.gather(1, best)[:, 0], d.gather(1, best[..., None].expand(-1, 1, 3))[:, 0]
+            s, d = s.gather(1, best)[:, 0], d.gather(2, best[None].expand(3, -1, -1))[:, :, 0]
         length = arc[:, 0, 14]
         rest = self.rest_lengths()
         k = best[:, 0]
-        axial = (torch.cumsum(rest, 0) - rest)[k] + (s + d[:, 2]) * rest[k] / length
+        axial = (torch.cumsum(rest, 0) - rest)[k] + (s + d[2]) * rest[k] / length
         p0, r0 = self.base_pose()
-        local = torch.stack([d[:, 0], d[:, 1], axial], dim=-1)
+        local = torch.stack([d[0], d[1], axial], dim=-1)
         return p0 + local @ r0.t()
 
 

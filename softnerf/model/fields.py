@@ -179,7 +179,8 @@ class KinematicSDFField(nn.Module):
         if self.deformation is not None:
             f_k = torch.cat([f_k, cables_normalized], dim=-1)
         elif self.backbone is not None:
-            f_k = torch.cat([f_k, self.backbone.kinematics(cables_normalized)], dim=-1)
+            settings, which = torch.unique(cables_normalized, dim=0, return_inverse=True)
+            f_k = torch.cat([f_k, self.backbone.kinematics(settings)[which]], dim=-1)
         return f_k
 
     def warp(self, x: torch.Tensor, f_k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

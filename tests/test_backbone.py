@@ -1,0 +1,189 @@
+"""The backbone warp (model.backbone) against analytic arcs, tubes and a visual hull of known pose."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from softnerf.config import FieldConfig, tiny
+from softnerf.data.cameras import camera_rig
+from softnerf.model import SelfModel
+from softnerf.model.backbone import BackboneWarp, estimate_backbone
+from softnerf.model.fields import _mlp
+
+BOX = np.array([[-0.05, -0.2, -0.2], [0.25, 0.2, 0.2]])
+RANGE = np.array([[0.15, 0.2]] * 3)
+
+
+def _warp(segments=3, base=(0.1, -0.2, 0.0), axis=(1.0, 0.5, 0.2), length=1.5):
+    torch.manual_seed(0)
+    warp = BackboneWarp(_mlp([2, 16, 3 * segments]), segments)
+    warp.place(np.array(base), np.array(axis), length)
+    return warp
+
+
+def _set_arcs(warp, curvatures, log_stretch=None):
+    """Make every setting's arcs bend by `curvatures` (S, 2) radians per rest length (the last bias)."""
+    bias = torch.zeros(warp.segments, 3)
+    bias[:, :2] = torch.as_tensor(curvatures, dtype=torch.float32)
+    if log_stretch is not None:
+        bias[:, 2] = torch.as_tensor(log_stretch, dtype=torch.float32)
+    with torch.no_grad():
+        warp.mlp[-1].bias.copy_(bias.reshape(-1))
+
+
+def _in_base_frame(warp, x):
+    p0, r0 = warp.base_pose()
+    return (x - p0) @ r0
+
+
+def _to_world(warp, local):
+    p0, r0 = warp.base_pose()
+    return p0 + local @ r0.t()
+
+
+def test_a_straight_backbone_is_the_identity():
+    warp = _warp()
+    x = torch.randn(500, 3)
+    backbone = warp.kinematics(torch.rand(7, 2) * 2 - 1)
+    for rows in (backbone[:1], backbone[torch.randint(0, 7, (500,))]):
+        assert torch.allclose(warp(x, rows), x, atol=2e-6)
+    axis = warp.base_pose()[1][:, 2]
+    assert torch.allclose(axis, torch.tensor([1.0, 0.5, 0.2]) / math.sqrt(1.29), atol=1e-6)
+
+
+def test_a_tube_around_a_constant_curvature_arc_unbends_to_a_straight_tube():
+    """Arc of curvature k = 1.2 / 1.5 bending towards the base frame's x axis; a tube of radius r around
+    it maps to the tube of radius r around the straight base axis, at the same arclength, and the tip
+    (a point known in closed form) to the straight tip (0, 0, L)."""
+    warp = _warp()
+    _set_arcs(warp, [[1.2, 0.0]] * 3)
+    rows = warp.kinematics(torch.zeros(1, 2))
+    k, L = 1.2 / 1.5, 1.5
+    s = torch.rand(400) * L
+    phi = torch.rand(400) * 2 * math.pi
+    r = 0.1
+    theta = k * s
+    centre = torch.stack([(1 - torch.cos(theta)) / k, torch.zeros_like(s), torch.sin(theta) / k], dim=-1)
+    normal = torch.stack([torch.cos(theta), torch.zeros_like(s), -torch.sin(theta)], dim=-1)
+    binormal = torch.tensor([0.0, 1.0, 0.0]).expand(400, 3)
+    tube = centre + r * (torch.cos(phi)[:, None] * normal + torch.sin(phi)[:, None] * binormal)
+    unbent = _in_base_frame(warp, warp(_to_world(warp, tube), rows))
+    expected = torch.stack([r * torch.cos(phi), r * torch.sin(phi), s], dim=-1)
+    assert torch.allclose(unbent, expected, atol=2e-6)
+    tip = torch.tensor([[(1 - math.cos(k * L)) / k, 0.0, math.sin(k * L) / k]])
+    assert torch.allclose(_in_base_frame(warp, warp(_to_world(warp, tip), rows)), torch.tensor([[0, 0, L]]),
+                          atol=2e-6)  # fmt: skip
+    # beyond the tip the body continues straight along the tip's tangent: 0.2 past it maps to L + 0.2
+    beyond = tip + 0.2 * torch.tensor([[math.sin(k * L), 0.0, math.cos(k * L)]])
+    assert torch.allclose(_in_base_frame(warp, warp(_to_world(warp, beyond), rows))[0, 2], torch.tensor(L + 0.2),
+                          atol=2e-6)  # fmt: skip
+
+
+def test_the_chain_composes_its_arcs_and_stretch_moves_the_rest_arclength():
+    """An S-bend (+k then -k, equal lengths) ends parallel to its base at (2 (1 - cos t) / k, 0,
+    2 sin t / k); a stretched arc maps its end to the end of its rest length."""
+    warp = _warp(segments=2, length=2.0)
+    _set_arcs(warp, [[0.8, 0.0], [-0.8, 0.0]])
+    rows = warp.kinematics(torch.zeros(1, 2)).view(2, 15)
+    k, t = 0.8 / 2.0, 0.8 / 2.0
+    _, r0 = warp.base_pose()
+    end_local = (rows[1, :3] - warp.base_pose()[0]) @ r0
+    mid = torch.tensor([(1 - math.cos(t)) / k, 0.0, math.sin(t) / k])
+    assert torch.allclose(end_local, mid, atol=1e-6)  # the second arc's start is the first's end
+    end = rows[1, :3] + rows[1, 3:12].view(3, 3) @ torch.tensor([-(1 - math.cos(t)) / k, 0.0, math.sin(t) / k])
+    unbent = _in_base_frame(warp, warp(end[None], rows.view(1, -1)))
+    assert torch.allclose(unbent, torch.tensor([[0.0, 0.0, 2.0]]), atol=2e-6)
+    assert torch.allclose(_in_base_frame(warp, end[None]), 2 * mid[None], atol=2e-6)
+    # stretch: both arcs 1.25x longer (straight): the stretched tip at 2.5 maps to the rest tip at 2.0
+    _set_arcs(warp, [[0.0, 0.0], [0.0, 0.0]], log_stretch=[math.log(1.25)] * 2)
+    rows = warp.kinematics(torch.zeros(1, 2))
+    tip = _to_world(warp, torch.tensor([[0.05, 0.0, 2.5]]))
+    assert torch.allclose(_in_base_frame(warp, warp(tip, rows)), torch.tensor([[0.05, 0.0, 2.0]]), atol=2e-6)
+
+
+def test_the_warp_has_finite_first_and_second_derivatives_straight_and_bent():
+    for curvature in (0.0, 1.0):
+        warp = _warp()
+        _set_arcs(warp, [[curvature, 0.3 * curvature]] * 3)
+        x = (torch.randn(300, 3) * 0.5).requires_grad_(True)
+        xc = warp(x, warp.kinematics(torch.rand(300, 2) * 2 - 1))
+        (grad,) = torch.autograd.grad((xc**2).sum(), x, create_graph=True)
+        grad.square().sum().backward()
+        assert torch.isfinite(grad).all()
+        params = [p.grad for p in warp.parameters() if p.grad is not None]
+        assert params and all(torch.isfinite(g).all() for g in params)
+        assert warp.mlp[-1].weight.grad.abs().sum() > 0  # the cables reach the loss through the curvatures
+
+
+def test_field_with_the_backbone_starts_as_the_plain_field_and_matches_its_inference_path():
+    cfg = tiny()
+    cfg.field.backbone = True
+    cfg.field.kinematic_concat = False
+    torch.manual_seed(0)
+    field = SelfModel.create(cfg, BOX, RANGE, device="cpu").net.field
+    x = torch.rand(200, 3) * 2 - 1
+    f_k = field.kinematic_features(torch.rand(200, 3) * 2 - 1)
+    assert f_k.shape == (200, cfg.field.kinematic_features + cfg.field.backbone_segments * 15)
+    canonical, _ = field.warp(x, f_k)
+    assert torch.allclose(canonical, x, atol=2e-6)
+    with torch.no_grad():
+        for p in field.backbone.parameters():
+            p.add_(torch.randn_like(p) * 0.3)
+    f_k = field.kinematic_features(torch.rand(200, 3) * 2 - 1).detach()
+    sdf, _ = field.sdf_and_features(x, f_k)
+    with torch.no_grad():
+        sdf_i, _ = field.sdf_and_features(x, f_k)
+    assert torch.allclose(sdf_i, sdf, atol=1e-5) and sdf.std() > 1e-3
+
+
+def test_backbone_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="field.deformation and field.backbone"):
+        FieldConfig(deformation=True, backbone=True)
+    with pytest.raises(ValueError, match="field.backbone_segments"):
+        FieldConfig(backbone=True, backbone_segments=0)
+    assert FieldConfig(backbone=True, kinematic_concat=False).backbone
+
+
+def _tube_masks(cameras, base, directions, length, radius):
+    """Masks of straight tubes from `base` along each of `directions`, by splatting their volume."""
+    rng = np.random.default_rng(0)
+    masks, c2w, intr, configs = [], [], [], []
+    for c, d in enumerate(directions):
+        s = rng.uniform(0, length, 20000)
+        offset = rng.normal(size=(20000, 3))
+        offset -= (offset @ d)[:, None] * d
+        offset *= (radius * np.sqrt(rng.uniform(0, 1, 20000)) / np.linalg.norm(offset, axis=1))[:, None]
+        pts = base + s[:, None] * d + offset
+        for cam in cameras:
+            uv, _ = cam.project(pts)
+            m = np.zeros((cam.height, cam.width), dtype=np.uint8)
+            ok = np.isfinite(uv).all(axis=1)
+            col = np.clip(uv[ok, 0].astype(int), 0, cam.width - 1)
+            row = np.clip(uv[ok, 1].astype(int), 0, cam.height - 1)
+            m[row, col] = 1
+            masks.append(m)
+            c2w.append(cam.c2w)
+            intr.append([cam.fx, cam.fy, cam.cx, cam.cy])
+            configs.append(c)
+    return np.stack(c2w), np.array(intr), np.stack(masks), np.array(configs)
+
+
+def test_the_visual_hull_finds_a_swinging_tubes_base_axis_and_length():
+    """A 0.2 m tube clamped at `base` swings up to 25 degrees about the +x axis: the estimate finds the
+    clamp, the mean direction and the length within the hull's resolution."""
+    box = np.array([[-0.03, -0.12, -0.12], [0.23, 0.12, 0.12]])
+    cameras = camera_rig(box.mean(axis=0), 0.6, n_views=16, width=96, box=box)
+    base = np.array([0.0, 0.01, -0.005])
+    angles = np.radians([0, 25, -25, 18, -18, 12])
+    tilts = np.radians([0, 0, 0, 90, 90, 45])
+    directions = [
+        np.array([np.cos(a), np.sin(a) * np.cos(t), np.sin(a) * np.sin(t)]) for a, t in zip(angles, tilts)
+    ]
+    found_base, axis, length = estimate_backbone(*_tube_masks(cameras, base, directions, 0.2, 0.012), box,
+                                                 resolution=48)  # fmt: skip
+    cell = (box[1] - box[0]).max() / 47
+    assert np.linalg.norm(found_base - base) < 3 * cell
+    assert axis @ np.array([1.0, 0.0, 0.0]) > math.cos(math.radians(8))
+    assert abs(length - 0.2) < 0.02 + 2 * cell
