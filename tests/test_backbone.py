@@ -77,8 +77,8 @@ def test_a_tube_around_a_constant_curvature_arc_unbends_to_a_straight_tube():
                           atol=2e-6)  # fmt: skip
     # beyond the tip the body continues straight along the tip's tangent: 0.2 past it maps to L + 0.2
     beyond = tip + 0.2 * torch.tensor([[math.sin(k * L), 0.0, math.cos(k * L)]])
-    assert torch.allclose(_in_base_frame(warp, warp(_to_world(warp, beyond), rows))[0, 2], torch.tensor(L + 0.2),
-                          atol=2e-6)  # fmt: skip
+    along = _in_base_frame(warp, warp(_to_world(warp, beyond), rows))[0, 2]
+    assert torch.allclose(along, torch.tensor(L + 0.2), atol=2e-6)
 
 
 def test_the_chain_composes_its_arcs_and_stretch_moves_the_rest_arclength():
@@ -92,7 +92,8 @@ def test_the_chain_composes_its_arcs_and_stretch_moves_the_rest_arclength():
     end_local = (rows[1, :3] - warp.base_pose()[0]) @ r0
     mid = torch.tensor([(1 - math.cos(t)) / k, 0.0, math.sin(t) / k])
     assert torch.allclose(end_local, mid, atol=1e-6)  # the second arc's start is the first's end
-    end = rows[1, :3] + rows[1, 3:12].view(3, 3) @ torch.tensor([-(1 - math.cos(t)) / k, 0.0, math.sin(t) / k])
+    second = torch.tensor([-(1 - math.cos(t)) / k, 0.0, math.sin(t) / k])  # in its own start frame
+    end = rows[1, :3] + rows[1, 3:12].view(3, 3) @ second
     unbent = _in_base_frame(warp, warp(end[None], rows.view(1, -1)))
     assert torch.allclose(unbent, torch.tensor([[0.0, 0.0, 2.0]]), atol=2e-6)
     assert torch.allclose(_in_base_frame(warp, end[None]), 2 * mid[None], atol=2e-6)

@@ -378,8 +378,12 @@ def test_deformation_only_field_needs_the_warp():
 @pytest.mark.parametrize(
     "changes",
     [
-        {}, {"include_xyz": False}, {"deformation": True}, {"deformation": True, "kinematic_concat": False},
-        {"backbone": True}, {"backbone": True, "kinematic_concat": False},
+        {},
+        {"include_xyz": False},
+        {"deformation": True},
+        {"deformation": True, "kinematic_concat": False},
+        {"backbone": True},
+        {"backbone": True, "kinematic_concat": False},
     ],
     ids=["paper", "no-xyz", "deformation", "warp-only", "backbone", "backbone-only"],
 )

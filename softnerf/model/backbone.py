@@ -223,7 +223,8 @@ def estimate_backbone(
     """Base point, axis and length (world frame, metres) of a clamped trunk, from its training masks.
 
     Each configuration's visual hull is carved on a resolution^3 grid over the scene box from up to
-    `max_views` of its images (a point is kept when some view sees it and none in whose image it falls sees background).
+    `max_views` of its images (a point is kept when some view sees it and none in whose image it falls
+    sees background).
     The base region is where the hulls agree most (the part that moves least: occupied in at least 80 %
     as many configurations as the most-occupied point); the axis runs from its centroid to the centroid
     of the union of the hulls; the base is the base region's far end against the axis, and the length

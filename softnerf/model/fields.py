@@ -115,10 +115,11 @@ class KinematicSDFField(nn.Module):
             )
         self.backbone = None
         if cfg.backbone:
-            dims = [num_cables] + [cfg.backbone_width] * (cfg.backbone_depth - 1) + [3 * cfg.backbone_segments]
+            width, depth, segments = cfg.backbone_width, cfg.backbone_depth, cfg.backbone_segments
+            dims = [num_cables] + [width] * (depth - 1) + [3 * segments]
             mlp = _mlp(dims, activation=lambda: nn.Softplus(beta=10))
             _he_init(mlp)
-            self.backbone = BackboneWarp(mlp, cfg.backbone_segments)
+            self.backbone = BackboneWarp(mlp, segments)
         xyz_dim = 3 if cfg.include_xyz else 0
         in_dim = xyz_dim + self.hash_grid.output_dim + (cfg.kinematic_features if cfg.kinematic_concat else 0)
         s_dims = [in_dim] + [cfg.sdf_width] * (cfg.sdf_depth - 1) + [1 + cfg.geo_features]

@@ -221,7 +221,8 @@ class Trainer:
         )  # fmt: skip
         norm = self.net.norm
         base_n = norm.points(torch.as_tensor(base, dtype=torch.float32, device=norm.center.device))
-        backbone.place(base_n.cpu().numpy(), axis, 1.1 * length / float(norm.scale))  # a bent body reaches less far than its length
+        # 10 % more: a bent body reaches less far from its base than its length
+        backbone.place(base_n.cpu().numpy(), axis, 1.1 * length / float(norm.scale))
 
     # -- schedules -------------------------------------------------------------------------------
     def lr_factor(self, it: int) -> float:
