@@ -109,10 +109,6 @@ class BackboneWarp(nn.Module):
         self.base_rotation = nn.Parameter(torch.zeros(3))
         self.log_rest_lengths = nn.Parameter(torch.full((segments,), math.log(2.0 / segments)))
 
-    @property
-    def output_dim(self) -> int:
-        return self.segments * self.ROW
-
     @torch.no_grad()
     def place(self, base: np.ndarray, axis: np.ndarray, length: float) -> None:
         """Start the backbone at `base` along `axis` with a rest length `length` (normalised frame)."""
