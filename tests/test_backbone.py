@@ -1,5 +1,6 @@
 """The backbone warp (model.backbone) against analytic arcs, tubes and a visual hull of known pose."""
 
+import csv
 import math
 
 import numpy as np
@@ -188,3 +189,44 @@ def test_the_visual_hull_finds_a_swinging_tubes_base_axis_and_length():
     assert np.linalg.norm(found_base - base) < 3 * cell
     assert axis @ np.array([1.0, 0.0, 0.0]) > math.cos(math.radians(8))
     assert abs(length - 0.2) < 0.02 + 2 * cell
+
+
+def test_a_fresh_training_places_the_backbone_on_the_simulated_trunk_and_fits_it(tmp_path):
+    """On a small simulated dataset: the backbone starts at the robot's clamp, along its rest axis (the
+    simulator's centre line of the first configuration), as long as the body or a little longer; a
+    short training with the warp lowers a training view's mask error and bends the backbone."""
+    from softnerf.data import load_dataset, simulate_dataset
+    from softnerf.train.trainer import Trainer, train_run
+
+    root = tmp_path / "tiny"
+    simulate_dataset(root, preset="tiny", seed=3, progress=False)
+    dataset = load_dataset(root)
+    cfg = tiny()
+    cfg.field.backbone = True
+    cfg.train.iters = 400
+    trainer = Trainer(cfg, dataset, out=None, device="cpu", progress=False)
+    backbone, norm = trainer.net.field.backbone, trainer.net.norm
+    p0, r0 = backbone.base_pose()
+    base = (p0 * norm.scale + norm.center).detach().numpy()
+    length = float(backbone.rest_lengths().sum().detach() * norm.scale)
+    centre_line = np.asarray(dataset.config_info(dataset.split("train")[0].config)["centerline"])
+    true_length = float(np.linalg.norm(np.diff(centre_line, axis=0), axis=1).sum())
+    assert np.linalg.norm(base - centre_line[0]) < 0.15 * true_length
+    chord = centre_line[-1] - centre_line[0]
+    assert float(r0[:, 2].detach().numpy() @ chord) / np.linalg.norm(chord) > math.cos(math.radians(30))
+    assert 0.9 * true_length < length < 1.35 * true_length
+    model = train_run(root, tmp_path / "run", cfg, device="cpu", progress=False)
+    with open(tmp_path / "run" / "log.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    backbone, norm = model.net.field.backbone, model.net.norm
+    cables = torch.as_tensor(np.stack([f.cable_lengths for f in dataset.split("train")]), dtype=torch.float32)
+    with torch.no_grad():
+        kappa = backbone.kinematics(norm.cables(cables)).view(len(cables), -1, 15)[..., 12:14]
+    assert float(kappa.abs().max()) > 0  # the cables now bend the centre line
+    assert int(rows[-1]["iter"]) == cfg.train.iters
+    frame = dataset.split("train")[0]
+
+    def mask_mse(m):
+        return float(((m.render(frame.camera, frame.cable_lengths)["mask"] - dataset.load_mask(frame)) ** 2).mean())
+
+    assert mask_mse(model) < 0.6 * mask_mse(trainer.model)
