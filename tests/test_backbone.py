@@ -227,6 +227,7 @@ def test_a_fresh_training_places_the_backbone_on_the_simulated_trunk_and_fits_it
     frame = dataset.split("train")[0]
 
     def mask_mse(m):
-        return float(((m.render(frame.camera, frame.cable_lengths)["mask"] - dataset.load_mask(frame)) ** 2).mean())
+        predicted = m.render(frame.camera, frame.cable_lengths)["mask"]
+        return float(((predicted - dataset.load_mask(frame)) ** 2).mean())
 
     assert mask_mse(model) < 0.6 * mask_mse(trainer.model)
