@@ -140,6 +140,30 @@ def test_field_with_the_backbone_starts_as_the_plain_field_and_matches_its_infer
     assert torch.allclose(sdf_i, sdf, atol=1e-5) and sdf.std() > 1e-3
 
 
+def test_a_backbone_models_sdf_has_a_gradient_in_the_cable_lengths():
+    """Planning descends on the cable lengths through the SDF: the warp passes that gradient on, and it
+    matches a central finite difference."""
+    cfg = tiny()
+    cfg.field.backbone = True
+    torch.manual_seed(0)
+    model = SelfModel.create(cfg, BOX, RANGE, device="cpu")
+    with torch.no_grad():
+        model.net.field.backbone.mlp[-1].weight.normal_(0.0, 0.5)
+    points = torch.as_tensor(np.linspace(BOX[0], BOX[1], 50), dtype=torch.float32)
+    cables = torch.tensor([[0.16, 0.18, 0.19], [0.16, 0.18, 0.19]], dtype=torch.float64, requires_grad=True)
+
+    def total(c):
+        return model.net.sdf(points, model.net.kinematic_features(c.float())).double().sum()
+
+    (grad,) = torch.autograd.grad(total(cables), cables)
+    step = torch.zeros_like(cables)
+    step[0, 1] = 1e-3
+    with torch.no_grad():
+        numeric = (total(cables + step) - total(cables - step)) / 2e-3
+    assert grad[0, 1] != 0 and torch.isclose(grad[0, 1], numeric, rtol=0.05)
+    assert torch.isclose(grad[0, 1], grad[1, 1])  # identical rows, each its own gradient
+
+
 def test_backbone_config_errors_name_the_field():
     with pytest.raises(ValueError, match="field.deformation and field.backbone"):
         FieldConfig(deformation=True, backbone=True)

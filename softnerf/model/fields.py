@@ -180,8 +180,12 @@ class KinematicSDFField(nn.Module):
         if self.deformation is not None:
             f_k = torch.cat([f_k, cables_normalized], dim=-1)
         elif self.backbone is not None:
-            settings, which = torch.unique(cables_normalized, dim=0, return_inverse=True)
-            f_k = torch.cat([f_k, self.backbone.kinematics(settings)[which]], dim=-1)
+            if cables_normalized.requires_grad:  # a plan's gradient w.r.t. each row (unique has none)
+                arcs = self.backbone.kinematics(cables_normalized)
+            else:  # training: a batch's rays share a few settings
+                settings, which = torch.unique(cables_normalized, dim=0, return_inverse=True)
+                arcs = self.backbone.kinematics(settings)[which]
+            f_k = torch.cat([f_k, arcs], dim=-1)
         return f_k
 
     def warp(self, x: torch.Tensor, f_k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
