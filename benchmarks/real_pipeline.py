@@ -110,7 +110,28 @@ def train(
     return train_run(data, out, cfg, device="auto", progress=False)
 
 
-CAPTURE_SETTINGS = ("actuations", "video_frames", "frames", "width", "height", "k1", "seed", "first_octave")
+CAPTURE_SETTINGS = (
+    "actuations", "video_frames", "frames", "width", "height", "k1", "seed", "first_octave", "scale",
+)  # fmt: skip
+
+
+def known_distance(value: str, capture: Path, name: str) -> float | None:
+    """--scale as metres: None for "none"; for "truth", the largest dimension of actuation `name`'s true
+    mesh (what a tape measure on the real robot would give); otherwise the number given."""
+    if value == "none":
+        return None
+    if value == "truth":
+        import trimesh
+
+        from softnerf.data.capture import load_capture_truth
+        from softnerf.data.real.normalize import point_set_diameter
+
+        mesh = trimesh.load(load_capture_truth(capture).mesh_path(name), force="mesh", process=False)
+        return point_set_diameter(np.asarray(mesh.vertices))
+    try:
+        return float(value)
+    except ValueError:
+        raise SystemExit(f"--scale: expected none, truth or metres, got {value!r}") from None
 
 
 def check_reuse(work: Path, args: argparse.Namespace) -> None:
@@ -233,6 +254,12 @@ def main() -> None:
     ap.add_argument("--iters", type=int, default=None, help="training iterations (default: the preset's)")
     ap.add_argument("--methods", nargs="*", default=["softnerf", "trbst", "softnerf_true"])
     ap.add_argument("--eval-scale", type=int, default=4, help="render held-out masks at 1/N resolution")
+    ap.add_argument(
+        "--scale",
+        default="none",
+        help="the importer's known distance: none, truth (the first actuation's largest dimension, from "
+        "its true mesh) or metres",
+    )
     ap.add_argument("--first-octave", type=int, default=-1, help="SIFT first octave (0 = faster)")
     ap.add_argument("--threads", type=int, default=1, help="CPU threads for SfM and training")
     ap.add_argument("--seed", type=int, default=0)
@@ -278,9 +305,12 @@ def main() -> None:
         (work / "settings.json").write_text(json.dumps({k: getattr(args, k) for k in CAPTURE_SETTINGS}))
     names = load_capture_truth(capture).names
     imported = work / "imported"
+    scale = known_distance(args.scale, capture, names[0])
     options = ImportOptions(
         frames=args.frames,
         test_configs=(names[-1],),
+        scale=scale,
+        scale_config=names[0] if scale is not None else None,
         overwrite=True,
         sfm=SfMOptions(threads=args.threads, first_octave=args.first_octave),
     )
@@ -309,6 +339,8 @@ def main() -> None:
             "mean": float(err.position.mean() / err.scene_size),
         },
         "scene_size_m": err.scene_size,
+        "known_distance_m": scale,
+        "similarity_scale": err.scale,
         "mask_iou": {"mean": float(np.mean(ious)), "min": float(np.min(ious))},
         "sfm_seconds": poses_info.get("seconds"),
         "points3D": poses_info.get("points3D"),
