@@ -9,18 +9,29 @@ Stages (each timed):
      frame);
   4. training (`--preset`, `--iters`): SoftNeRF and TRBST on the imported dataset, SoftNeRF on the true one;
   5. Fig. 8: mask MSE / IoU on the held-out actuation, against the exact masks (and, for the imported
-     models, against the colour-keyed input masks), and pictures of predicted vs input masks.
+     models, against the colour-keyed input masks), and pictures of predicted vs input masks;
+  6. 3D (issue 17): each model meshed at the held-out actuation and at `--score-train` training ones,
+     mapped into the capture's true frame (`softnerf.eval.truth_frame`: applied_transform inverted, then
+     the similarity between COLMAP's cameras and the true ones) and scored against the true meshes with
+     `softnerf eval`'s metrics; twice for the imported models: with that similarity's fitted scale, and
+     with the import's metric scale (`--scale`) kept, only position and orientation aligned.
 
 `--reuse` keeps what a killed run finished: a complete capture and import in --work are used as they are,
 a training with a checkpoint resumes (`softnerf train --resume`), one with a model is loaded, and a
 held-out evaluation already written (RUN/heldout_xN.npz) is read back; work/settings.json must show the
-same capture and import settings, a loaded model the same config. Reused stages have no time in times_s
+same capture and import settings, a loaded model the same config. The 3D scores are cached too
+(RUN/truth3d_rR_nN.json). Reused stages have no time in times_s
 (a model's train_seconds, its step time, survives resumes).
 
 The paper's scale is `--actuations 21 --video-frames 88 --frames 22 --width 1024 --height 576` (hours on a
 2-core CPU). Prints a table; writes JSON to --out and pictures to --pictures.
 
     python benchmarks/real_pipeline.py --actuations 6 --frames 10 --width 480 --height 270 --iters 600
+
+The paper's data path of issue 17 (docs/results/real_pipeline/README.md):
+
+    python benchmarks/real_pipeline.py --actuations 12 --video-frames 24 --frames 12 --width 480 \
+        --height 270 --scale truth --first-octave 0 --iters 1000
 """
 
 from __future__ import annotations
@@ -101,7 +112,7 @@ def train(
         if model.config.to_dict() != cfg.to_dict():
             raise SystemExit(f"{out}: --reuse: the model there was trained with other settings")
         return model
-    for stale in out.glob("heldout_x*.npz"):  # evaluations of the model about to change
+    for stale in [*out.glob("heldout_x*.npz"), *out.glob("truth3d_*.json")]:  # of the model to change
         stale.unlink()
     if reuse and (out / "checkpoints" / "last.pt").exists():
         return train_run(data, out, cfg, device="auto", resume=True, progress=False)
@@ -242,6 +253,75 @@ def picture_sheet(rows: dict[str, list[tuple]], path: Path, max_views: int = 4) 
     Image.fromarray(sheet).save(path)
 
 
+class MeshCache:
+    """A model whose meshes are made once per cable setting (the 3D stage scores each twice)."""
+
+    def __init__(self, model: Any):
+        self.model, self.meshes, self.seconds = model, {}, 0.0
+
+    def mesh(self, cable_lengths: np.ndarray, resolution: int = 256) -> Any:
+        key = (tuple(np.round(np.asarray(cable_lengths, dtype=np.float64), 9)), resolution)
+        if key not in self.meshes:
+            t = time.perf_counter()
+            self.meshes[key] = self.model.mesh(cable_lengths, resolution=resolution)
+            self.seconds += time.perf_counter() - t
+        return self.meshes[key].copy()
+
+
+def scored_configs(data: Path, n_train: int) -> dict[str, list[int]]:
+    """The held-out configurations and `n_train` evenly spaced training ones."""
+    from softnerf.data import load_dataset
+
+    ds = load_dataset(data)
+    train_ids = sorted(ds.configs("train"))
+    picks = np.unique(np.linspace(0, len(train_ids) - 1, n_train).round().astype(int)) if n_train else []
+    return {"held_out": sorted(ds.configs("test")), "train": [train_ids[i] for i in picks]}
+
+
+def truth_3d(
+    model: Any, data: Path, capture: Path, alignments: dict[str, Any], configs: dict[str, list[int]],
+    resolution: int, n_points: int,
+) -> dict[str, Any]:  # fmt: skip
+    """3D metrics of `model` in the capture's true frame, per alignment and per group of configurations
+    (`softnerf.eval.truth_frame.score_in_truth_frame`)."""
+    from softnerf.data import load_dataset
+    from softnerf.data.capture import load_capture_truth
+    from softnerf.eval.truth_frame import score_in_truth_frame
+
+    ds, truth, cached = load_dataset(data), load_capture_truth(capture), MeshCache(model)
+    out: dict[str, Any] = {}
+    for label, alignment in alignments.items():
+        out[label] = {
+            group: score_in_truth_frame(cached, ds, truth, alignment, ids, resolution, n_points)
+            for group, ids in configs.items()
+            if ids
+        }
+    out["mesh_seconds"] = round(cached.seconds, 1)
+    return out
+
+
+TABLE_3D = (
+    ("chamfer_l1_cm", "Chamfer cm", "{:.3f}"), ("accuracy_cm", "Acc. cm", "{:.3f}"),
+    ("completeness_cm", "Comp. cm", "{:.3f}"), ("completion_ratio_2cm", "ratio gt>p %", "{:.1f}"),
+    ("completion_ratio_2cm_pred_to_gt", "ratio p>gt %", "{:.1f}"), ("fscore_1mm", "F@1mm", "{:.1f}"),
+    ("fscore_2mm", "F@2mm", "{:.1f}"), ("fscore_5mm", "F@5mm", "{:.1f}"),
+    ("tip_error_mm", "tip mm", "{:.1f}"),
+)  # fmt: skip
+
+
+def print_3d(results: dict[str, Any]) -> None:
+    head = f"{'method':<14} {'alignment':<10} {'configs':<9}" + "".join(f" {h:>12}" for _, h, _ in TABLE_3D)
+    print(head)
+    for method, scores in results.items():
+        for label, groups in scores.items():
+            if label == "mesh_seconds":
+                continue
+            for group, res in groups.items():
+                values = [(res["mean"].get(k), fmt) for k, _, fmt in TABLE_3D]  # None: inf in JSON
+                cells = "".join(f" {'-' if v is None else fmt.format(v):>12}" for v, fmt in values)
+                print(f"{method:<14} {label:<10} {group:<9}{cells}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--actuations", type=int, default=6)
@@ -254,6 +334,9 @@ def main() -> None:
     ap.add_argument("--iters", type=int, default=None, help="training iterations (default: the preset's)")
     ap.add_argument("--methods", nargs="*", default=["softnerf", "trbst", "softnerf_true"])
     ap.add_argument("--eval-scale", type=int, default=4, help="render held-out masks at 1/N resolution")
+    ap.add_argument("--mesh-resolution", type=int, default=256, help="marching-cubes grid of the 3D stage")
+    ap.add_argument("--points", type=int, default=50_000, help="surface samples per mesh (3D stage)")
+    ap.add_argument("--score-train", type=int, default=3, help="training actuations also scored in 3D")
     ap.add_argument(
         "--scale",
         default="none",
@@ -348,7 +431,17 @@ def main() -> None:
     }
     print(json.dumps(import_report, indent=1))
 
+    from softnerf.eval.truth_frame import TruthAlignment, truth_alignment
+
+    alignments = {
+        "similarity": truth_alignment(ds, truth),
+        "metric": truth_alignment(ds, truth, metric=True),
+    }
+    import_report["truth_alignment"] = {k: a.summary() for k, a in alignments.items()}
+    scored = scored_configs(imported, args.score_train)
+    names_of = {g: [ds.config_info(c)["name"] for c in ids] for g, ids in scored.items()}
     results: dict[str, Any] = {}
+    results_3d: dict[str, Any] = {}
     pictures: dict[str, list[tuple]] = {}
     true_data = None
     for method in args.methods:
@@ -378,6 +471,18 @@ def main() -> None:
         metrics["iterations"] = model.meta.get("iterations")
         results[method] = metrics
         pictures[method] = pics
+        # 3D: the true-camera dataset is in the truth's frame already
+        aligned = {"truth": TruthAlignment.identity()} if method == "softnerf_true" else alignments
+        cache = work / f"run_{method}" / f"truth3d_r{args.mesh_resolution}_n{args.points}.json"
+        if reuse and cache.exists():
+            results_3d[method] = json.loads(cache.read_text())
+            print(f"[3d {method}] reused {cache}", flush=True)
+        else:
+            with _timed(f"3d {method}", times):
+                results_3d[method] = truth_3d(
+                    model, data, capture, aligned, scored, args.mesh_resolution, args.points
+                )
+            write_json(cache, results_3d[method])
 
     if pictures:
         picture_sheet(pictures, args.pictures / "heldout_masks.png")
@@ -393,12 +498,15 @@ def main() -> None:
         mse_in = m["mask_mse_vs_input"] if method != "softnerf_true" else float("nan")
         print(f"{method:<16} {m['mask_mse_vs_exact']:>17.5f} {m['mask_iou_vs_exact']:>14.1f} {mse_in:>17.5f} "
               f"{m['train_seconds']:>8.0f}")  # fmt: skip
+    print()
+    print_3d(results_3d)
     doc = {
         "settings": vars(args)
         | {"work": str(args.work), "out": str(args.out), "pictures": str(args.pictures)},
         "times_s": times,
         "import": import_report,
         "held_out": results,
+        "truth_3d": {"configs": names_of, "results": results_3d},
     }
     write_json(args.out, doc)
     print(f"wrote {args.out}")

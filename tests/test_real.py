@@ -450,6 +450,32 @@ def test_import_dataset_format_and_world_frame(capture: Path, imported: Path) ->
         assert np.all(in_ds >= ds.scene_box[0]) and np.all(in_ds <= ds.scene_box[1])
 
 
+def test_import_maps_back_to_the_truth_through_applied_transform(capture: Path, imported: Path) -> None:
+    """The import's COLMAP model and applied_transform reproduce the dataset's cameras, and the map from
+    the dataset into the true frame (`softnerf.eval.truth_frame`) carries the true meshes into the scene
+    box and the dataset's cameras onto the true ones."""
+    from softnerf.eval.truth_frame import applied_transform, sfm_cameras, truth_alignment
+
+    ds = load_dataset(imported)
+    truth = load_capture_truth(capture)
+    a, sfm = applied_transform(ds), sfm_cameras(ds)
+    assert sfm is not None and len(sfm) == len(ds.frames)
+    for frame in ds.frames:
+        np.testing.assert_allclose(
+            (a @ sfm[frame.image_path.stem])[:3, 3], frame.camera.c2w[:3, 3], atol=1e-9
+        )
+    al = truth_alignment(ds, truth)
+    assert al.cameras == "colmap"
+    err = pose_errors(ds, truth)
+    np.testing.assert_allclose(al.camera_error_m, err.position, atol=1e-9)  # the same alignment
+    assert al.scale == pytest.approx(err.scale, rel=1e-9)  # true metres per dataset unit
+    back = np.linalg.inv(al.matrix)
+    for name in truth.names:
+        verts = np.asarray(trimesh.load(truth.mesh_path(name)).vertices)
+        in_ds = verts @ back[:3, :3].T + back[:3, 3]
+        assert np.all(in_ds >= ds.scene_box[0]) and np.all(in_ds <= ds.scene_box[1])
+
+
 def _photo_folders(ds, root: Path) -> Path:
     """The dataset's images as photo folders <name>/<video frame:06d>.png (the COLMAP model's names)."""
     for c in ds.configs():
