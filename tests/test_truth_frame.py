@@ -196,3 +196,6 @@ def test_missing_truth_names_the_file_and_field(tmp_path: Path) -> None:
     del truth.data["videos"]["c000"]
     with pytest.raises(ValueError, match=r"capture\.json: videos\.c000: missing"):
         truth_alignment(ds, truth)
+    ds.meta["configs"][0].pop("frames")
+    with pytest.raises(ValueError, match=r"transforms\.json: configs: configuration 0 has no name"):
+        truth_alignment(ds, truth)

@@ -169,6 +169,11 @@ def truth_alignment(
     for config in dataset.configs():
         info = dataset.config_info(config)
         name = info.get("name")
+        if name is None or "frames" not in info:
+            raise ValueError(
+                f"{Path(dataset.root) / 'transforms.json'}: configs: configuration {config} has no name "
+                "and video frames (written by an import of a capture)"
+            )
         videos = truth.data.get("videos", {})
         if name not in videos:
             raise ValueError(
