@@ -105,6 +105,10 @@ def train(
     if iters is not None:
         cfg.train.iters = iters
     cfg.train.threads = threads
+    if method == "trbst":
+        # No training meshes on this path (a real robot has none) to calibrate TRBST's level on, which
+        # would leave it at the fixed 0.5: the level comes from its own training signal, the masks.
+        cfg.trbst.level_from = "masks"
     # Real captures: the background is a textured room the model does not hold; colour only on the robot.
     cfg.train.color_loss_in_mask_only = True
     if reuse and (out / "model.pt").exists():
