@@ -32,6 +32,7 @@ import numpy as np
 import trimesh
 
 from softnerf.data.capture import CaptureTruth, umeyama
+from softnerf.data.real.colmap import read_colmap_model
 from softnerf.eval.metrics import DEFAULT_POINTS, mean_metrics, mesh_metrics
 
 
@@ -128,8 +129,6 @@ def sfm_cameras(dataset: Any) -> dict[str, np.ndarray] | None:
     index_path = folder / "frames.json"
     if not index_path.is_file():
         raise ValueError(f"{index_path}: missing: it names the dataset image of each COLMAP image")
-    from softnerf.data.real.colmap import read_colmap_model
-
     index = json.loads(index_path.read_text())
     poses = read_colmap_model(folder)
     # a given model may hold images the import did not keep: those are not in the index
