@@ -215,7 +215,17 @@ def test_the_visual_hull_finds_a_swinging_tubes_base_axis_and_length():
     assert abs(length - 0.2) < 0.02 + 2 * cell
 
 
-def test_a_fresh_training_places_the_backbone_on_the_simulated_trunk_and_fits_it(tmp_path):
+def test_masks_with_no_common_body_are_a_clear_error():
+    box = np.array([[-0.03, -0.12, -0.12], [0.23, 0.12, 0.12]])
+    cameras = camera_rig(box.mean(axis=0), 0.6, n_views=4, width=32, box=box)
+    c2w = np.stack([c.c2w for c in cameras])
+    intrinsics = np.array([[c.fx, c.fy, c.cx, c.cy] for c in cameras])
+    empty = np.zeros((4, 32, 32), dtype=np.uint8)
+    with pytest.raises(ValueError, match="no point of the scene box lies inside every mask"):
+        estimate_backbone(c2w, intrinsics, empty, np.zeros(4, dtype=int), box)
+
+
+def test_a_fresh_training_places_the_backbone_on_the_simulated_trunk_and_fits_it(tmp_path, monkeypatch):
     """On a small simulated dataset: the backbone starts at the robot's clamp, along its rest axis (the
     simulator's centre line of the first configuration), as long as the body or a little longer; a
     short training with the warp lowers a training view's mask error and bends the backbone."""
@@ -255,3 +265,12 @@ def test_a_fresh_training_places_the_backbone_on_the_simulated_trunk_and_fits_it
         return float(((predicted - dataset.load_mask(frame)) ** 2).mean())
 
     assert mask_mse(model) < 0.6 * mask_mse(trainer.model)
+
+    def no_hull(*args, **kwargs):
+        raise ValueError("no point of the scene box lies inside every mask of any configuration")
+
+    import softnerf.train.trainer as trainer_module
+
+    monkeypatch.setattr(trainer_module, "estimate_backbone", no_hull)
+    with pytest.raises(ValueError, match=f"{root}: field.backbone cannot be placed: no point"):
+        Trainer(cfg, dataset, out=None, device="cpu", progress=False)

@@ -147,6 +147,7 @@ class Trainer:
         self.out = Path(out) if out is not None else None
         self.progress = progress
         self.data = TrainImages(dataset)
+        self.dataset_root = getattr(dataset, "root", "the dataset")
         fresh = model is None
         if model is None:
             torch.manual_seed(self.tcfg.seed)
@@ -215,10 +216,13 @@ class Trainer:
         backbone = getattr(self.net.field, "backbone", None)
         if backbone is None:
             return
-        base, axis, length = estimate_backbone(
-            self.data.c2w.numpy(), self.data.intrinsics.numpy(), self.data.mask, self.data.configs.numpy(),
-            self.model.scene_box, seed=self.tcfg.seed,
-        )  # fmt: skip
+        try:
+            base, axis, length = estimate_backbone(
+                self.data.c2w.numpy(), self.data.intrinsics.numpy(), self.data.mask,
+                self.data.configs.numpy(), self.model.scene_box, seed=self.tcfg.seed,
+            )  # fmt: skip
+        except ValueError as exc:
+            raise ValueError(f"{self.dataset_root}: field.backbone cannot be placed: {exc}") from exc
         norm = self.net.norm
         base_n = norm.points(torch.as_tensor(base, dtype=torch.float32, device=norm.center.device))
         # 10 % more: a bent body reaches less far from its base than its length
