@@ -1,7 +1,7 @@
 """The precision goal table (issue #12): train each row on a dataset, score its test configurations.
 
     .venv/bin/python benchmarks/precision.py --data DATA --out DIR [--rows fast,paper_field]
-        [--iters N] [--resolution 256] [--threads 1] [--parallel] [--json FILE]
+        [--iters N] [--seed S] [--resolution 256] [--threads 1] [--parallel] [--json FILE]
 
 Rows (each a config made from the `fast` preset, trained with `--iters` and its schedule scaled):
 - `fast`: the preset as it is at this commit;
@@ -74,6 +74,8 @@ def run_row(name: str, args: argparse.Namespace) -> dict:
     ]  # fmt: skip
     if args.iters:
         train += ["--iters", str(args.iters)]
+    if args.seed is not None:
+        train += ["--train.seed", str(args.seed)]
     t0 = time.perf_counter()
     subprocess.run(train, check=True, env=env, cwd=ROOT)
     t_train = time.perf_counter() - t0
@@ -114,6 +116,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--rows", default="fast,paper_field")
     p.add_argument("--iters", type=int, default=None, help="iterations per row (default: the preset's)")
+    p.add_argument("--seed", type=int, default=None, help="train.seed of every row (default: the preset's)")
     p.add_argument("--resolution", type=int, default=256)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--parallel", action="store_true", help="run the rows at once (one process each)")
@@ -136,6 +139,7 @@ def main(argv: list[str] | None = None) -> None:
         "machine": machine_info(),
         "load_at_start": load,
         "iters": args.iters,
+        "seed": args.seed,
         "resolution": args.resolution,
         "threads": args.threads,
         "rows": rows,
