@@ -169,12 +169,12 @@ class BackboneWarp(nn.Module):
         s_far = torch.atan2(k_far * a, w) / k_far
         s = torch.minimum(torch.where(near, s_near, s_far).clamp_min(0.0), length)
         theta2 = k2 * s * s
-        b = s * s * _versinc(theta2)
-        e0, e1, e2 = y0 - ku * b, y1 - kv * b, a - s * _sinc(theta2)  # y - c(s*)
+        sinc, versinc = _sinc(theta2), _versinc(theta2)  # the arc's point and its frame share them
+        b = s * s * versinc
+        e0, e1, e2 = y0 - ku * b, y1 - kv * b, a - s * sinc  # y - c(s*), arc_point per component
         # R(s*)^T e = exp(-s [omega]x) e by Rodrigues, -s omega = (kv s, -ku s, 0)
         o0, o1 = kv * s, -ku * s
         c0, c1, c2 = o1 * e2, -o0 * e2, o0 * e1 - o1 * e0
-        sinc, versinc = _sinc(theta2), _versinc(theta2)
         d = torch.stack(
             [
                 e0 + sinc * c0 + versinc * (o1 * c2),
