@@ -175,7 +175,7 @@ def test_backbone_config_errors_name_the_field():
 def _tube_masks(cameras, base, directions, length, radius):
     """Masks of straight tubes from `base` along each of `directions`, by splatting their volume."""
     rng = np.random.default_rng(0)
-    masks, c2w, intr, configs = [], [], [], []
+    masks, frame_cameras, configs = [], [], []
     for c, d in enumerate(directions):
         s = rng.uniform(0, length, 20000)
         offset = rng.normal(size=(20000, 3))
@@ -190,10 +190,9 @@ def _tube_masks(cameras, base, directions, length, radius):
             row = np.clip(uv[ok, 1].astype(int), 0, cam.height - 1)
             m[row, col] = 1
             masks.append(m)
-            c2w.append(cam.c2w)
-            intr.append([cam.fx, cam.fy, cam.cx, cam.cy])
+            frame_cameras.append(cam)
             configs.append(c)
-    return np.stack(c2w), np.array(intr), np.stack(masks), np.array(configs)
+    return frame_cameras, np.stack(masks), np.array(configs)
 
 
 def test_the_visual_hull_finds_a_swinging_tubes_base_axis_and_length():
@@ -218,11 +217,9 @@ def test_the_visual_hull_finds_a_swinging_tubes_base_axis_and_length():
 def test_masks_with_no_common_body_are_a_clear_error():
     box = np.array([[-0.03, -0.12, -0.12], [0.23, 0.12, 0.12]])
     cameras = camera_rig(box.mean(axis=0), 0.6, n_views=4, width=32, box=box)
-    c2w = np.stack([c.c2w for c in cameras])
-    intrinsics = np.array([[c.fx, c.fy, c.cx, c.cy] for c in cameras])
     empty = np.zeros((4, 32, 32), dtype=np.uint8)
     with pytest.raises(ValueError, match="no point of the scene box lies inside every mask"):
-        estimate_backbone(c2w, intrinsics, empty, np.zeros(4, dtype=int), box)
+        estimate_backbone(cameras, empty, np.zeros(4, dtype=int), box)
 
 
 def test_a_fresh_training_places_the_backbone_on_the_simulated_trunk_and_fits_it(tmp_path, monkeypatch):

@@ -25,10 +25,13 @@ whose least-moving part is the clamped base. They are learned from there.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import torch
 from torch import nn
+
+from softnerf.data.cameras import Camera
 
 _SMALL = 1e-4  # below this theta^2 (or t^2), the series
 
@@ -206,8 +209,7 @@ class BackboneWarp(nn.Module):
 
 
 def estimate_backbone(
-    c2w: np.ndarray,
-    intrinsics: np.ndarray,
+    cameras: Sequence[Camera],
     masks: np.ndarray | torch.Tensor,
     configs: np.ndarray,
     scene_box: np.ndarray,
@@ -227,14 +229,14 @@ def estimate_backbone(
     the farthest occupied point from it.
 
     Args:
-        c2w: (N, 4, 4) camera-to-world (OpenGL axes), intrinsics (N, 4) fx, fy, cx, cy, masks (N, H, W)
-        (nonzero: robot), configs (N,) configuration ids, scene_box (2, 3).
+        cameras: the N images' cameras, masks (N, H, W) (nonzero: robot), configs (N,) configuration
+        ids, scene_box (2, 3).
 
     Raises:
         ValueError: no grid point lies in any configuration's hull (masks or cameras that disagree).
     """
     masks = masks.numpy() if isinstance(masks, torch.Tensor) else np.asarray(masks)
-    c2w, intrinsics, configs = np.asarray(c2w), np.asarray(intrinsics), np.asarray(configs)
+    configs = np.asarray(configs)
     box = np.asarray(scene_box, dtype=np.float64)
     axes = [np.linspace(box[0, i], box[1, i], resolution) for i in range(3)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -251,15 +253,9 @@ def estimate_backbone(
         inside = np.ones(len(grid), dtype=bool)
         seen_any = np.zeros(len(grid), dtype=bool)
         for i in frames:
-            rel = grid - c2w[i, :3, 3]
-            cam = rel @ c2w[i, :3, :3]  # camera coordinates (OpenGL: looking along -z)
-            depth = -cam[:, 2]
-            ok = depth > 1e-9
-            fx, fy, cx, cy = intrinsics[i]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                u = np.where(ok, fx * cam[:, 0] / depth + cx, -1.0)
-                v = np.where(ok, -fy * cam[:, 1] / depth + cy, -1.0)
-            seen = ok & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+            uv, _ = cameras[i].project(grid)  # NaN behind the camera
+            u, v = np.nan_to_num(uv[:, 0], nan=-1.0), np.nan_to_num(uv[:, 1], nan=-1.0)
+            seen = (u >= 0) & (u < W) & (v >= 0) & (v < H)
             col = np.clip(u.astype(np.int64), 0, W - 1)
             row = np.clip(v.astype(np.int64), 0, H - 1)
             background = seen & (masks[i][row, col] == 0)

@@ -147,7 +147,6 @@ class Trainer:
         self.out = Path(out) if out is not None else None
         self.progress = progress
         self.data = TrainImages(dataset)
-        self.dataset_root = getattr(dataset, "root", "the dataset")
         fresh = model is None
         if model is None:
             torch.manual_seed(self.tcfg.seed)
@@ -164,7 +163,7 @@ class Trainer:
         self.cable_span = torch.tensor(span[:, 1] - span[:, 0], dtype=torch.float32)
         if fresh:
             self.init_background()
-            self.init_backbone()
+            self.init_backbone(dataset.root)
         self.generator = torch.Generator().manual_seed(self.tcfg.seed)
         self.uniform = UniformPixelSampler(self.data.height, self.data.width)
         t = self.tcfg
@@ -210,19 +209,19 @@ class Trainer:
             mean = self.data.rgb[:64][outside].float().mean(dim=0) / 255.0
             self.net.background.copy_(torch.logit(mean.clamp(0.02, 0.98)))
 
-    def init_backbone(self) -> None:
+    def init_backbone(self, dataset_root: Any) -> None:
         """Place a backbone warp's straight centre line on the trunk the training masks show
-        (`model.backbone.estimate_backbone`), in the normalised scene frame."""
+        (`model.backbone.estimate_backbone`), in the normalised scene frame; errors name `dataset_root`."""
         backbone = getattr(self.net.field, "backbone", None)
         if backbone is None:
             return
         try:
             base, axis, length = estimate_backbone(
-                self.data.c2w.numpy(), self.data.intrinsics.numpy(), self.data.mask,
-                self.data.configs.numpy(), self.model.scene_box, seed=self.tcfg.seed,
+                [f.camera for f in self.data.frames], self.data.mask, self.data.configs.numpy(),
+                self.model.scene_box, seed=self.tcfg.seed,
             )  # fmt: skip
         except ValueError as exc:
-            raise ValueError(f"{self.dataset_root}: field.backbone cannot be placed: {exc}") from exc
+            raise ValueError(f"{dataset_root}: field.backbone cannot be placed: {exc}") from exc
         norm = self.net.norm
         base_n = norm.points(torch.as_tensor(base, dtype=torch.float32, device=norm.center.device))
         # 10 % more: a bent body reaches less far from its base than its length
