@@ -22,7 +22,6 @@ Then the metrics of `softnerf eval` (`softnerf.eval.metrics.mesh_metrics`) on th
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +31,7 @@ import numpy as np
 import trimesh
 
 from softnerf.data.capture import CaptureTruth, umeyama
+from softnerf.data.dataset import read_json
 from softnerf.data.real.colmap import read_colmap_model
 from softnerf.eval.metrics import DEFAULT_POINTS, mean_metrics, mesh_metrics
 
@@ -129,7 +129,7 @@ def sfm_cameras(dataset: Any) -> dict[str, np.ndarray] | None:
     index_path = folder / "frames.json"
     if not index_path.is_file():
         raise ValueError(f"{index_path}: missing: it names the dataset image of each COLMAP image")
-    index = json.loads(index_path.read_text())
+    index = read_json(index_path)
     poses = read_colmap_model(folder)
     # a given model may hold images the import did not keep: those are not in the index
     return {Path(index[key]).stem: cam.c2w for key, cam in poses.cameras.items() if key in index}
