@@ -355,6 +355,18 @@ def test_rows_are_configs_of_the_base():
         row_config("nerf", base)
 
 
+def test_trbst_rays_set_only_the_faithful_rows_rays_per_step():
+    base = preset("tiny")  # 64 rays per image, 32 of them error-guided once the maps exist
+    faithful = row_config("trbst_faithful", base, trbst_rays=16)
+    assert faithful.train.rays_per_image == 16 and faithful.train.n_error_rays == 16
+    assert row_config("trbst_faithful", base, trbst_rays=4096).train.rays_per_image == 4096
+    for row in ("trbst", "softnerf"):  # the other rows keep the preset's
+        assert row_config(row, base, trbst_rays=16).train.rays_per_image == base.train.rays_per_image
+    assert row_config("trbst_faithful", base).train.rays_per_image == base.train.rays_per_image
+    with pytest.raises(ValueError, match="budget.trbst_rays"):
+        dataclasses.replace(BUDGETS["tiny"], trbst_rays=0)
+
+
 def test_bench_options_come_from_the_budget_named_by_budget(capsys):
     cmd = parse_bench(["reproduce", "--data", "d", "--out", "o", "--budget", "tiny", "--iters", "20",
                        "--final-views", "None", "--methods", "trbst", "softnerf"])  # fmt: skip

@@ -165,6 +165,10 @@ class Budget:
         final_points: surface samples per mesh of the final evaluation.
         threads: torch CPU threads (0: all cores).
         figure_width: pixels per panel of the shape pictures.
+        trbst_rays: rays per step of the faithful TRBST row; None: the preset's `rays_per_image`. The
+            released code renders every pixel of one image per step, which a CPU cannot afford at
+            200 px (40k rays); a few hundred rays per step are mostly background, and its relu field
+            dies under them.
     """
 
     name: Annotated[PresetName, tyro.conf.arg(name="budget")]
@@ -181,6 +185,7 @@ class Budget:
     final_points: int = DEFAULT_POINTS
     threads: int = 0
     figure_width: int = 320
+    trbst_rays: int | None = None
 
     def __post_init__(self) -> None:
         minimum = {
@@ -195,6 +200,7 @@ class Budget:
             "final_points": 1,
             "threads": 0,
             "figure_width": 1,
+            "trbst_rays": 1,
         }
         for name, low in minimum.items():
             value = getattr(self, name)
@@ -223,11 +229,17 @@ BUDGETS: dict[str, Budget] = {
 
 
 # ---------------------------------------------------------------- configs
-def row_config(row: str, base: Config) -> Config:
-    """The config of one row of Table II from the budget's (scaled) preset."""
+def row_config(row: str, base: Config, trbst_rays: int | None = None) -> Config:
+    """The config of one row of Table II from the budget's (scaled) preset; `trbst_rays` (the budget's)
+    sets the faithful TRBST row's rays per step."""
     if row not in ROWS:
         raise ValueError(f"methods: unknown row {row!r}; choose from {', '.join(ROWS)}")
-    return ROWS[row](base)
+    cfg = ROWS[row](base)
+    if row == "trbst_faithful" and trbst_rays is not None:
+        # the row has no error-guided rays (FAITHFUL_TRAIN), so their count only has to fit
+        n_error = min(cfg.train.n_error_rays, trbst_rays)
+        cfg.train = dataclasses.replace(cfg.train, rays_per_image=trbst_rays, n_error_rays=n_error)
+    return cfg
 
 
 @dataclass(frozen=True)
@@ -407,7 +419,7 @@ def train_method(
 ) -> dict[str, Any]:
     """Train one row of Table II into `run` with the curve callback, evaluate it on the test split,
     and return (and write as run/reproduce.json) its record: times, curve, metrics."""
-    cfg = row_config(method, plan.base)
+    cfg = row_config(method, plan.base, plan.budget.trbst_rays)
     started = _now()
     run.mkdir(parents=True, exist_ok=False)
     cfg.save(run / "config.json")
@@ -796,7 +808,7 @@ def reproduce(
             for method in methods:
                 rel = run_folder(method, s, len(all_seeds))
                 run = out / rel
-                cfg = row_config(method, plans[s].base)
+                cfg = row_config(method, plans[s].base, plans[s].budget.trbst_rays)
                 record = _reusable(run, method, cfg, data) if resume else None
                 if record is not None:
                     reused.append(record)

@@ -41,10 +41,11 @@ MAX_REDRAWS = 1000  # train.py: n_restarts
 # The released training settings that `TrainConfig` has fields for, as `section.field` overrides (train.py:
 # Adam (0.9, 0.999) at a constant 5e-4, one image per step, its pixels uniform, from the image's centre
 # half for the first 200 steps). Not here, as the trainer has no switch for them: a whole image per
-# step (every pixel once; rays_per_image = W * H comes closest) and ReduceLROnPlateau (factor 0.1,
-# patience 20 validations) on the validation loss. Their restart (fresh weights and optimiser when a
-# validation loss equals the one before: a dead relu field) is `train.restart_dead`, which checks the
-# field itself (`is_dead`) at every log row and keeps the iteration count.
+# step (every pixel once; `bench reproduce --trbst-rays` sets the rays per step, W * H comes closest)
+# and ReduceLROnPlateau (factor 0.1, patience 20 validations) on the validation loss. Their restart
+# (fresh weights and optimiser when a validation loss equals the one before: a dead relu field) is
+# `train.restart_dead`, which checks the field itself (`is_dead`) at every log row and keeps the
+# iteration count.
 FAITHFUL_TRAIN: dict[str, Any] = {
     "train.lr_mlp": 5e-4,
     "train.warmup_iters": 0,
