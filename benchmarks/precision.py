@@ -14,7 +14,8 @@ Rows (each a config made from the `fast` preset, trained with `--iters` and its 
   only through the warp (`field.no-kinematic-concat`);
 - `backbone`: `fast` with each point unbent along a cable-driven centre line of constant-curvature
   arcs (`field.backbone`, model.backbone); `backbone_only`: the same with no F_k at the decoder;
-  `backbone_12`: 12 arcs instead of 6;
+  `backbone_12`: 12 arcs instead of 6; `backbone_lr`: the warp at 5x the MLPs' learning rate
+  (`train.lr_backbone` 5e-3);
 - `box_error_map`: `fast` with the error maps on the silhouette's box, 8 x 8 blocks (`train.error_map`);
 - `cable_jitter`: `fast` with noise of 5 % of the range on each image's cable lengths (`train.cable_jitter`).
 
@@ -49,6 +50,7 @@ ROWS = {
     "backbone": ["--field.backbone"],
     "backbone_only": ["--field.backbone", "--field.no-kinematic-concat"],
     "backbone_12": ["--field.backbone", "--field.backbone-segments", "12"],
+    "backbone_lr": ["--field.backbone", "--train.lr-backbone", "5e-3"],
     "box_error_map": ["--train.error-map", "box"],
     "cable_jitter": ["--train.cable-jitter", "0.05"],
 }  # fmt: skip

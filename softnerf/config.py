@@ -255,6 +255,7 @@ class TrainConfig:
     lr: float = 1e-2  # hash grid
     lr_mlp: float = 1e-3
     lr_variance: float | None = None  # of the NeuS sharpness parameter (None: lr_mlp, as NeuS)
+    lr_backbone: float | None = None  # of field.backbone's MLP, base pose and rest lengths (None: lr_mlp)
     warmup_iters: int = 500
     lr_final_ratio: float = 0.05  # cosine decay to lr * ratio
     rays_per_image: int = 256  # 64 error-guided + 192 uniform (Sec. II-C)
@@ -334,8 +335,10 @@ class TrainConfig:
             "center_crop_iters": (_at_least(0), "an integer >= 0"),
             "adam_beta2": (lambda v: isinstance(v, int | float) and 0 <= v < 1, "a number in [0, 1)"),
         })  # fmt: skip
-        if self.lr_variance is not None and not _positive(self.lr_variance):
-            raise ValueError(f"train.lr_variance: expected None or a number > 0, got {self.lr_variance!r}")
+        for name in ("lr_variance", "lr_backbone"):
+            value = getattr(self, name)
+            if value is not None and not _positive(value):
+                raise ValueError(f"train.{name}: expected None or a number > 0, got {value!r}")
 
 
 @dataclass

@@ -1,6 +1,7 @@
 """The backbone warp (model.backbone) against analytic arcs, tubes and a visual hull of known pose."""
 
 import csv
+import dataclasses
 import math
 
 import numpy as np
@@ -262,6 +263,15 @@ def test_a_fresh_training_places_the_backbone_on_the_simulated_trunk_and_fits_it
         return float(((predicted - dataset.load_mask(frame)) ** 2).mean())
 
     assert mask_mse(model) < 0.6 * mask_mse(trainer.model)
+
+    cfg.train.lr_backbone = 5e-3  # the warp's own learning rate: every warp parameter, nothing else
+    groups = Trainer(cfg, dataset, out=None, device="cpu", progress=False).optimizer.param_groups
+    own = [g for g in groups if g["base_lr"] == 5e-3]
+    warp = [p.shape for p in trainer.net.field.backbone.parameters()]
+    assert len(own) == 1 and [p.shape for p in own[0]["params"]] == warp and (3,) in warp  # the pose too
+    assert all(g["base_lr"] != 5e-3 for g in trainer.optimizer.param_groups)
+    with pytest.raises(ValueError, match="train.lr_backbone"):
+        dataclasses.replace(cfg.train, lr_backbone=0.0)
 
     def no_hull(*args, **kwargs):
         raise ValueError("no point of the scene box lies inside every mask of any configuration")

@@ -188,12 +188,16 @@ class Trainer:
         named = list(self.net.named_parameters())
         grid_params = [p for n, p in named if "hash_grid" in n]
         variance = [p for n, p in named if n == "field.variance" and self.tcfg.lr_variance is not None]
-        other = [p for n, p in named if "hash_grid" not in n and not any(p is v for v in variance)]
+        own_backbone = self.tcfg.lr_backbone is not None
+        backbone = [p for n, p in named if n.startswith("field.backbone.") and own_backbone]
+        own = [*grid_params, *variance, *backbone]
+        other = [p for n, p in named if not any(p is q for q in own)]
         groups = [{"params": other, "lr": self.tcfg.lr_mlp, "base_lr": self.tcfg.lr_mlp}]
         if grid_params:
             groups.append({"params": grid_params, "lr": self.tcfg.lr, "base_lr": self.tcfg.lr, "eps": 1e-15})
-        if variance:
-            groups.append({"params": variance, "lr": self.tcfg.lr_variance, "base_lr": self.tcfg.lr_variance})
+        for params, lr in ((backbone, self.tcfg.lr_backbone), (variance, self.tcfg.lr_variance)):
+            if params:
+                groups.append({"params": params, "lr": lr, "base_lr": lr})
         self.optimizer = torch.optim.Adam(groups, betas=(0.9, self.tcfg.adam_beta2))
         self.iteration = 0
         self.elapsed = 0.0
