@@ -354,6 +354,13 @@ class Config:
         _check("", self, {})
         if self.method == "trbst" and self.train.w_mask_sdf > 0:
             raise ValueError("train.w_mask_sdf: needs an SDF; method trbst has an occupancy field, use 0")
+        if self.method == "trbst" and self.preset in PRESETS:
+            changed = _changed_fields(PRESETS[self.preset]().field, self.field, "field.")
+            if changed:
+                raise ValueError(
+                    f"{', '.join(changed)}: SoftNeRF's field options; method trbst has its own field "
+                    "(trbst.*) and would ignore them"
+                )
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -396,6 +403,18 @@ def _from_dict(cls: type, data: dict[str, Any], source: str) -> Any:
         return cls(**kwargs)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{source}: {exc}") from exc
+
+
+def _changed_fields(a: Any, b: Any, prefix: str) -> list[str]:
+    """The dotted names of the fields where dataclass `b` differs from `a`."""
+    out = []
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if dataclasses.is_dataclass(x):
+            out += _changed_fields(x, y, f"{prefix}{f.name}.")
+        elif x != y:
+            out.append(f"{prefix}{f.name}")
+    return out
 
 
 def paper() -> Config:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from softnerf.config import TRBSTConfig, tiny
+from softnerf.config import Config, TRBSTConfig, tiny
 from softnerf.data import load_dataset, simulate_dataset
 from softnerf.data.cameras import camera_rig
 from softnerf.model import SelfModel
@@ -77,6 +77,18 @@ def test_faithful_config_and_its_checks():
     cfg.value_activation = "relu"  # set after the config's own check: the field checks it
     with pytest.raises(ValueError, match="trbst.value_activation: expected 'sigmoid' or 'none'"):
         TRBSTField(cfg, 4)
+
+
+def test_softnerf_field_options_on_trbst_are_refused_by_name():
+    base = tiny()
+    field = dataclasses.replace(base.field, backbone=True, sdf_width=48)
+    with pytest.raises(ValueError, match=r"^field.sdf_width, field.backbone: .*method trbst"):
+        Config(method="trbst", preset="tiny", field=field, train=base.train)
+    grid = dataclasses.replace(base.field, hash_grid=dataclasses.replace(base.field.hash_grid, n_levels=2))
+    with pytest.raises(ValueError, match=r"^field.hash_grid.n_levels: "):
+        Config(method="trbst", preset="tiny", field=grid)
+    assert Config(method="trbst", preset="tiny", field=base.field).method == "trbst"  # the preset's: fine
+    assert Config(method="softnerf", preset="tiny", field=field).field.backbone  # SoftNeRF's own options
 
 
 def test_the_released_renderer_sums_raw_o0_and_relu_cuts_negative_o1():
