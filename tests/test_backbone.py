@@ -2,6 +2,7 @@
 
 import csv
 import dataclasses
+import logging
 import math
 
 import numpy as np
@@ -223,7 +224,9 @@ def test_masks_with_no_common_body_are_a_clear_error():
         estimate_backbone(cameras, empty, np.zeros(4, dtype=int), box)
 
 
-def test_a_fresh_training_places_the_backbone_on_the_simulated_trunk_and_fits_it(tmp_path, monkeypatch):
+def test_a_fresh_training_places_the_backbone_on_the_simulated_trunk_and_fits_it(
+    tmp_path, monkeypatch, caplog
+):
     """On a small simulated dataset: the backbone starts at the robot's clamp, along its rest axis (the
     simulator's centre line of the first configuration), as long as the body or a little longer; a
     short training with the warp lowers a training view's mask error and bends the backbone."""
@@ -273,10 +276,22 @@ def test_a_fresh_training_places_the_backbone_on_the_simulated_trunk_and_fits_it
     with pytest.raises(ValueError, match="train.lr_backbone"):
         dataclasses.replace(cfg.train, lr_backbone=0.0)
 
+    import softnerf.train.trainer as trainer_module
+
+    assert "outside the hash grid's cube" not in caplog.text  # the simulated trunk fits its grid
+    estimate = trainer_module.estimate_backbone
+
+    def long_trunk(*args, **kwargs):  # a trunk three times as long as its scene box allows
+        base, axis, length = estimate(*args, **kwargs)
+        return base, axis, 3 * length
+
+    monkeypatch.setattr(trainer_module, "estimate_backbone", long_trunk)
+    with caplog.at_level(logging.WARNING, logger="softnerf"):
+        Trainer(cfg, dataset, out=None, device="cpu", progress=False)
+    assert "outside the hash grid's cube" in caplog.text and f"{root}: field.backbone" in caplog.text
+
     def no_hull(*args, **kwargs):
         raise ValueError("no point of the scene box lies inside every mask of any configuration")
-
-    import softnerf.train.trainer as trainer_module
 
     monkeypatch.setattr(trainer_module, "estimate_backbone", no_hull)
     with pytest.raises(ValueError, match=f"{root}: field.backbone cannot be placed: no point"):
