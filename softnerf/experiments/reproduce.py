@@ -167,8 +167,8 @@ class Budget:
         figure_width: pixels per panel of the shape pictures.
         trbst_rays: rays per step of the faithful TRBST row; None: the preset's `rays_per_image`. The
             released code renders every pixel of one image per step, which a CPU cannot afford at
-            200 px (40k rays); a few hundred rays per step are mostly background, and its relu field
-            dies under them.
+            200 px (40k rays); under the presets' few rays per step, mostly background, its relu field
+            dies (docs/results/table2).
     """
 
     name: Annotated[PresetName, tyro.conf.arg(name="budget")]
