@@ -45,6 +45,7 @@ from softnerf.experiments.table2_report import (
     PAPER_TABLE2,
     TABLE_COLUMNS,
     TABLE_SOURCES,
+    _row_note,
     comparisons,
     format_stats,
     render_report,
@@ -353,6 +354,14 @@ def test_rows_are_configs_of_the_base():
     assert base.train.error_guide is True and base.method == "softnerf"
     with pytest.raises(ValueError, match="unknown row"):
         row_config("nerf", base)
+
+
+def test_the_faithful_rows_report_note_names_its_rays_per_step():
+    assert "whole-image batches (here 2048 rays per step, `--trbst-rays`) and" in _row_note(
+        "trbst_faithful", {"trbst_rays": 2048}
+    )
+    assert "whole-image batches and the plateau" in _row_note("trbst_faithful", {"trbst_rays": None})
+    assert "rays" not in _row_note("trbst", {"trbst_rays": 2048})
 
 
 def test_trbst_rays_set_only_the_faithful_rows_rays_per_step():

@@ -49,7 +49,7 @@ ROW_NOTES = {
     "trbst_faithful": "TRBST as its released code (H-Y-H-Y-H/SelfSimRobot) does it: its layers, inputs, "
     "raw value and relu density, MSE, sampling, Adam at 5e-4 with a centre crop for 200 steps, a dead "
     "field re-drawn at initialisation and restarted during training; its level from the training masks. "
-    "Not reproduced: whole-image batches and the plateau schedule (`TRBSTConfig.faithful`).",
+    "Not reproduced: whole-image batches{rays} and the plateau schedule (`TRBSTConfig.faithful`).",
     "trbst": "TRBST runs here with two changes of ours, without which it learned nothing at this budget: "
     "softplus for relu in its density, and the BCE silhouette loss of Eq. 8 for its MSE (`TRBSTConfig`).",
 }
@@ -531,6 +531,13 @@ def _views_text(budget: Mapping[str, Any]) -> str:
     return f"{budget['final_views']} view(s) per test configuration."
 
 
+def _row_note(method: str, budget: Mapping[str, Any]) -> str:
+    """ROW_NOTES[method], with the faithful TRBST row's rays per step (`Budget.trbst_rays`)."""
+    rays = budget.get("trbst_rays")
+    rays_text = f" (here {rays} rays per step, `--trbst-rays`)" if rays else ""
+    return ROW_NOTES.get(method, "").replace("{rays}", rays_text)
+
+
 def render_report(results: Mapping[str, Any]) -> str:
     """The Markdown text of report.md from a reproduction's results (see `reproduce`)."""
     budget = results["budget"]
@@ -641,7 +648,7 @@ def render_report(results: Mapping[str, Any]) -> str:
             lines += [
                 f"{name}'s shape is {level_text.replace('inside-IoU', 'silhouette IoU')} on "
                 f"{len(first['frames'])} training views' masks, no 3D mesh (`calibrate_level_on_masks`; its "
-                "Fig. 4 points use the released level 0.1). " + ROW_NOTES.get(method, ""),
+                "Fig. 4 points use the released level 0.1). " + _row_note(method, budget),
                 "",
             ]
             continue
@@ -654,7 +661,7 @@ def render_report(results: Mapping[str, Any]) -> str:
                 else ""
             )
             + "). "
-            + ROW_NOTES.get(method, ""),
+            + _row_note(method, budget),
             "",
         ]
     lines += [
