@@ -354,6 +354,14 @@ class Config:
         _check("", self, {})
         if self.method == "trbst" and self.train.w_mask_sdf > 0:
             raise ValueError("train.w_mask_sdf: needs an SDF; method trbst has an occupancy field, use 0")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def check_trains_as_set(self) -> None:
+        """Refuse a training that would ignore options: method trbst with SoftNeRF's field options
+        changed from its preset's (TRBST has its own field, `trbst.*`). Not checked when a saved model
+        is loaded, so older runs stay readable."""
         if self.method == "trbst" and self.preset in PRESETS:
             changed = _changed_fields(PRESETS[self.preset]().field, self.field, "field.")
             if changed:
@@ -361,9 +369,6 @@ class Config:
                     f"{', '.join(changed)}: SoftNeRF's field options; method trbst has its own field "
                     "(trbst.*) and would ignore them"
                 )
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "config") -> Config:

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from softnerf.cli import main
 from softnerf.config import Config, TRBSTConfig, tiny
 from softnerf.data import load_dataset, simulate_dataset
 from softnerf.data.cameras import camera_rig
@@ -79,16 +80,27 @@ def test_faithful_config_and_its_checks():
         TRBSTField(cfg, 4)
 
 
-def test_softnerf_field_options_on_trbst_are_refused_by_name():
+def test_softnerf_field_options_on_trbst_are_refused_by_name(tmp_path, capsys):
     base = tiny()
     field = dataclasses.replace(base.field, backbone=True, sdf_width=48)
     with pytest.raises(ValueError, match=r"^field.sdf_width, field.backbone: .*method trbst"):
-        Config(method="trbst", preset="tiny", field=field, train=base.train)
+        Config(method="trbst", preset="tiny", field=field, train=base.train).check_trains_as_set()
     grid = dataclasses.replace(base.field, hash_grid=dataclasses.replace(base.field.hash_grid, n_levels=2))
     with pytest.raises(ValueError, match=r"^field.hash_grid.n_levels: "):
-        Config(method="trbst", preset="tiny", field=grid)
-    assert Config(method="trbst", preset="tiny", field=base.field).method == "trbst"  # the preset's: fine
-    assert Config(method="softnerf", preset="tiny", field=field).field.backbone  # SoftNeRF's own options
+        Config(method="trbst", preset="tiny", field=grid).check_trains_as_set()
+    Config(method="trbst", preset="tiny", field=base.field).check_trains_as_set()  # the preset's: fine
+    Config(method="softnerf", preset="tiny", field=field).check_trains_as_set()  # SoftNeRF's own options
+    with pytest.raises(ValueError, match="field.backbone: SoftNeRF's field options"):  # a training refuses
+        Trainer(Config(method="trbst", preset="tiny", field=field), None, device="cpu", progress=False)
+    args = ["train", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "run"), "--preset", "tiny",
+            "--method", "trbst", "--field.backbone"]  # fmt: skip
+    with pytest.raises(SystemExit):
+        main(args)
+    err = capsys.readouterr().err.strip().splitlines()
+    wanted = "field.backbone: SoftNeRF's field options; method trbst has its own field (trbst.*) and would"
+    wanted += " ignore them"
+    assert err == [f"softnerf train: error: {wanted}"]
+    assert not (tmp_path / "run").exists()
 
 
 def test_the_released_renderer_sums_raw_o0_and_relu_cuts_negative_o1():

@@ -140,6 +140,8 @@ class Trainer:
         model: SelfModel | None = None,
         progress: bool = True,
     ):
+        if model is None:
+            config.check_trains_as_set()
         setup_cpu(config.train.threads)
         self.cfg = config
         self.tcfg = config.train
