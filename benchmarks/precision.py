@@ -15,7 +15,7 @@ Rows (each a config made from the `fast` preset, trained with `--iters` and its 
 - `backbone`: `fast` with each point unbent along a cable-driven centre line of constant-curvature
   arcs (`field.backbone`, model.backbone); `backbone_only`: the same with no F_k at the decoder;
   `backbone_12`: 12 arcs instead of 6; `backbone_lr`: the warp at 5x the MLPs' learning rate
-  (`train.lr_backbone` 5e-3);
+  (`train.lr_backbone` 5e-3), `backbone_lr3` at 3x (3e-3);
 - `box_error_map`: `fast` with the error maps on the silhouette's box, 8 x 8 blocks (`train.error_map`);
 - `cable_jitter`: `fast` with noise of 5 % of the range on each image's cable lengths (`train.cable_jitter`).
 
@@ -51,6 +51,7 @@ ROWS = {
     "backbone_only": ["--field.backbone", "--field.no-kinematic-concat"],
     "backbone_12": ["--field.backbone", "--field.backbone-segments", "12"],
     "backbone_lr": ["--field.backbone", "--train.lr-backbone", "5e-3"],
+    "backbone_lr3": ["--field.backbone", "--train.lr-backbone", "3e-3"],
     "box_error_map": ["--train.error-map", "box"],
     "cable_jitter": ["--train.cable-jitter", "0.05"],
 }  # fmt: skip
