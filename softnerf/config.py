@@ -363,7 +363,10 @@ class Config:
         changed from its preset's (TRBST has its own field, `trbst.*`). Not checked when a saved model
         is loaded, so older runs stay readable."""
         if self.method == "trbst" and self.preset in PRESETS:
-            changed = _changed_fields(PRESETS[self.preset]().field, self.field, "field.")
+            preset_field = dataclasses.asdict(PRESETS[self.preset]().field)
+            changed = [
+                name for name, _, _ in config_diff(preset_field, dataclasses.asdict(self.field), "field.")
+            ]
             if changed:
                 raise ValueError(
                     f"{', '.join(changed)}: SoftNeRF's field options; method trbst has its own field "
@@ -410,15 +413,16 @@ def _from_dict(cls: type, data: dict[str, Any], source: str) -> Any:
         raise ValueError(f"{source}: {exc}") from exc
 
 
-def _changed_fields(a: Any, b: Any, prefix: str) -> list[str]:
-    """The dotted names of the fields where dataclass `b` differs from `a`."""
+def config_diff(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[tuple[str, Any, Any]]:
+    """(dotted name, value in a, value in b) of every leaf of the nested dicts `a` (its keys) where `b`
+    differs, in a's order (`Config.to_dict` values)."""
     out = []
-    for f in dataclasses.fields(a):
-        x, y = getattr(a, f.name), getattr(b, f.name)
-        if dataclasses.is_dataclass(x):
-            out += _changed_fields(x, y, f"{prefix}{f.name}.")
+    for k, x in a.items():
+        y = b.get(k)
+        if isinstance(x, dict) and isinstance(y, dict):
+            out += config_diff(x, y, f"{prefix}{k}.")
         elif x != y:
-            out.append(f"{prefix}{f.name}")
+            out.append((f"{prefix}{k}", x, y))
     return out
 
 

@@ -641,6 +641,18 @@ def test_truncated_checkpoint_on_resume_is_one_line_offering_the_previous(mini, 
     assert resumed.meta["iterations"] == 12 and _log_iters(run) == [2, 4, 6, 8, 10, 12]
 
 
+def test_resume_refuses_another_config_naming_its_first_difference(mini, reference, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(reference, run)
+    cfg = _cfg()
+    cfg.train.lr_mlp, cfg.field.sdf_width = 2e-3, 40
+    with pytest.raises(ValueError) as info:
+        train_run(mini, run, cfg, device="cpu", resume=True, progress=False)
+    message = str(info.value)
+    assert message.startswith(f"{run / 'config.json'}: the run was made with another config")
+    assert "(field.sdf_width: 32 in the run, 40 now)" in message  # the first in the config's order
+
+
 def test_resume_refuses_another_dataset_naming_both(mini, reference, tmp_path, caplog):
     run = tmp_path / "run"
     shutil.copytree(reference, run)

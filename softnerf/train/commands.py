@@ -63,7 +63,6 @@ def parse(args: list[str], prog: str = "softnerf train") -> TrainCommand:
 def train(args: list[str], prog: str = "softnerf train") -> None:
     cmd = parse(args, prog)
     cfg = cmd.config if cmd.iters is None else scale_schedule(cmd.config, cmd.iters)
-    cfg.check_trains_as_set()  # before the dataset is read
     model = train_run(
         cmd.data,
         cmd.out,

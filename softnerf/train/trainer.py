@@ -40,7 +40,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from softnerf.config import Config
+from softnerf.config import Config, config_diff
 from softnerf.data import load_dataset
 from softnerf.data.dataset import transforms_fingerprint
 from softnerf.data.labelled import configs_with_meshes, labelled_points
@@ -620,6 +620,7 @@ def train_run(
     training into the same folder is refused, naming the holder's PID. `tensorboard`: log.csv's rows
     also as TensorBoard scalars in RUN/tensorboard/ (needs the tensorboard package)."""
     out = Path(out)
+    config.check_trains_as_set()  # before any work
     if tensorboard:
         summary_writer_class()  # a missing package is an error now, before any work
     ckpt = out / "checkpoints" / "last.pt"
@@ -677,7 +678,8 @@ def _prepare_run(
     _remove_leftovers(out)
     saved = Config.load(cfg_path)
     if saved.to_dict() != config.to_dict():
-        diff = _config_diff(saved.to_dict(), config.to_dict())
+        diffs = config_diff(saved.to_dict(), config.to_dict())  # the first one is named
+        diff = f"{diffs[0][0]}: {diffs[0][1]!r} in the run, {diffs[0][2]!r} now" if diffs else ""
         raise ValueError(
             f"{cfg_path}: the run was made with another config ({diff}); resume with the same options"
         )
@@ -738,14 +740,3 @@ def training_summary(trainer: Trainer, max_images: int = 256) -> dict[str, float
         "iterations": trainer.iteration,
         "train_seconds": round(trainer.elapsed, 2),
     }
-
-
-def _config_diff(a: dict, b: dict, prefix: str = "") -> str:
-    for k in a:
-        if isinstance(a[k], dict) and isinstance(b.get(k), dict):
-            d = _config_diff(a[k], b[k], f"{prefix}{k}.")
-            if d:
-                return d
-        elif a[k] != b.get(k):
-            return f"{prefix}{k}: {a[k]!r} in the run, {b.get(k)!r} now"
-    return ""
