@@ -54,14 +54,14 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     dataset = load_dataset(args.data)
+    cables = torch.tensor(np.stack([np.asarray(v) for v in dataset.configs("train").values()]),
+                          dtype=torch.float32)  # fmt: skip
     rows = {}
     for degree in args.degrees:
-        model = SelfModel.load(args.model)
+        model = SelfModel.load(args.model)  # afresh: a degree replaces the model's MLP
         backbone = getattr(model.net.field, "backbone", None)
         if backbone is None:
             parser.error(f"{args.model}: not a backbone model (field.backbone is off)")
-        cables = torch.tensor(np.stack([np.asarray(v) for v in dataset.configs("train").values()]),
-                              dtype=torch.float32)  # fmt: skip
         x = model.net.norm.cables(cables)
         residual = 0.0
         if degree > 0:

@@ -231,16 +231,16 @@ class Trainer:
         norm = self.net.norm
         base_n = norm.points(torch.as_tensor(base, dtype=torch.float32, device=norm.center.device))
         base_n = base_n.cpu().numpy()
-        # 10 % more: a bent body reaches less far from its base than its length
-        length_n = 1.1 * length / float(norm.scale)
+        reach = 1.1 * length  # 10 % more: a bent body reaches less far from its base than its length
+        length_n = reach / float(norm.scale)
         backbone.place(base_n, axis, length_n)
-        outside = float(np.abs(base_n + np.asarray(axis) * length_n).max()) - 1.0
+        outside = float(np.abs(base_n + axis * length_n).max()) - 1.0
         if outside > 0:  # the grid clamps its input to the cube: past it, every point has its face's features
             log.warning(
                 "%s: field.backbone: the straight canonical trunk (%.3f m from the base along its rest axis) "
                 "ends %.3f m outside the hash grid's cube; its tip will be blurred there. Enlarge "
                 "scene_box in transforms.json along that axis.",
-                dataset_root, length_n * float(norm.scale), outside * float(norm.scale),
+                dataset_root, reach, outside * float(norm.scale),
             )  # fmt: skip
 
     # -- schedules -------------------------------------------------------------------------------
