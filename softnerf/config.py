@@ -257,7 +257,17 @@ class TrainConfig:
     lr_variance: float | None = None  # of the NeuS sharpness parameter (None: lr_mlp, as NeuS)
     lr_backbone: float | None = None  # of field.backbone's MLP, base pose and rest lengths (None: lr_mlp)
     warmup_iters: int = 500
-    lr_final_ratio: float = 0.05  # cosine decay to lr * ratio
+    # after the warm-up: "cosine" decay to lr * lr_final_ratio; "plateau" (TRBST's released trainer) keeps
+    # the rates and multiplies them by plateau_factor each time the validation loss (mask MSE on every
+    # pixel of validation_images training images at validation_resolution, every validate_every
+    # iterations) has not improved for more than plateau_patience validations
+    lr_schedule: Literal["cosine", "plateau"] = "cosine"
+    lr_final_ratio: float = 0.05
+    plateau_factor: float = 0.1
+    plateau_patience: int = 50
+    validate_every: int = 100
+    validation_images: int = 4
+    validation_resolution: int = 100  # pixels along the image's long side
     rays_per_image: int = 256  # 64 error-guided + 192 uniform (Sec. II-C)
     images_per_iter: int = 1  # the paper: one image's rays per iteration
     w_color: float = 1.0  # Eq. 9
@@ -315,11 +325,11 @@ class TrainConfig:
         _check("train.", self, {
             **{k: (_at_least(1), "an integer >= 1") for k in (
                 "iters", "rays_per_image", "images_per_iter", "error_downsample", "error_refresh_every",
-                "error_box_blocks",
+                "error_box_blocks", "validate_every", "validation_images",
                 "log_every", "checkpoint_every", "level_every", "start_levels")},
             **{k: (_at_least(0), "an integer >= 0") for k in (
                 "warmup_iters", "cos_anneal_iters", "coarse_iters", "error_refresh_images", "seed",
-                "threads")},
+                "threads", "plateau_patience")},
             **{k: (_positive, "a number > 0") for k in ("lr", "lr_mlp", "fd_eps")},
             **{k: (_non_negative, "a number >= 0") for k in (
                 "w_color", "w_eikonal", "w_mask", "w_mask_sdf", "error_floor", "cable_jitter")},
@@ -333,6 +343,8 @@ class TrainConfig:
             "config_error_share": (lambda v: _non_negative(v) and v <= 1, "a number in [0, 1]"),
             "config_error_rate": (lambda v: _positive(v) and v <= 1, "a number in (0, 1]"),
             "center_crop_iters": (_at_least(0), "an integer >= 0"),
+            "plateau_factor": (lambda v: isinstance(v, int | float) and 0 < v < 1, "a number in (0, 1)"),
+            "validation_resolution": (_at_least(8), "an integer >= 8"),
             "adam_beta2": (lambda v: isinstance(v, int | float) and 0 <= v < 1, "a number in [0, 1)"),
         })  # fmt: skip
         for name in ("lr_variance", "lr_backbone"):

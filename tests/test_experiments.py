@@ -349,6 +349,7 @@ def test_rows_are_configs_of_the_base():
     assert faithful.trbst == TRBSTConfig.faithful(pos_frequencies=4, cmd_frequencies=2, branch_width=32)
     assert faithful.trbst.level_from == "masks" and faithful.train.lr_mlp == 5e-4
     assert faithful.train.center_crop_iters == 200 and faithful.train.adam_beta2 == 0.999
+    assert faithful.train.lr_schedule == "plateau" and faithful.train.plateau_patience == 50
     for cfg in cfgs.values():  # nothing else changes, and the base is left as it was
         assert cfg.field == base.field and cfg.render == base.render and cfg.train.iters == base.train.iters
     assert base.train.error_guide is True and base.method == "softnerf"
@@ -360,8 +361,10 @@ def test_the_faithful_rows_report_note_names_its_rays_per_step():
     assert "whole-image batches (here 2048 rays per step, `--trbst-rays`) and" in _row_note(
         "trbst_faithful", {"trbst_rays": 2048}
     )
-    assert "whole-image batches and the plateau" in _row_note("trbst_faithful", {"trbst_rays": None})
+    assert "whole-image batches and the early stop" in _row_note("trbst_faithful", {"trbst_rays": None})
     assert "rays" not in _row_note("trbst", {"trbst_rays": 2048})
+    note = _row_note("trbst_faithful", {"trbst_rays": None, "trbst_patience": 5})
+    assert "batches, the plateau patience of 50 validations (here 5, `--trbst-patience`) and the" in note
 
 
 def test_trbst_rays_set_only_the_faithful_rows_rays_per_step():
@@ -374,6 +377,12 @@ def test_trbst_rays_set_only_the_faithful_rows_rays_per_step():
     assert row_config("trbst_faithful", base).train.rays_per_image == base.train.rays_per_image
     with pytest.raises(ValueError, match="budget.trbst_rays"):
         dataclasses.replace(BUDGETS["tiny"], trbst_rays=0)
+    # the patience likewise: the faithful row only; the released 50 by default
+    assert row_config("trbst_faithful", base, trbst_patience=3).train.plateau_patience == 3
+    assert row_config("trbst_faithful", base).train.plateau_patience == 50
+    assert row_config("trbst", base, trbst_patience=3).train.lr_schedule == "cosine"
+    with pytest.raises(ValueError, match="budget.trbst_patience"):
+        dataclasses.replace(BUDGETS["tiny"], trbst_patience=-1)
 
 
 def test_bench_options_come_from_the_budget_named_by_budget(capsys):

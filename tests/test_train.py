@@ -377,3 +377,73 @@ def test_cable_jitter_moves_each_image_by_one_draw(tiny_data):
     ids = torch.arange(len(trainer.data))
     share = (trainer.jittered_cables(ids) - trainer.data.cable_lengths[ids]) / trainer.cable_span
     assert 0.035 < float(share.std()) < 0.065
+
+
+def test_plateau_schedule_cuts_the_rate_as_pytorchs_reduce_on_plateau():
+    """PlateauSchedule against torch.optim.lr_scheduler.ReduceLROnPlateau (mode "min", its defaults) on a
+    loss sequence with improvements, stalls, sub-threshold gains and repeats."""
+    from softnerf.train.trainer import PlateauSchedule
+
+    rng = np.random.default_rng(0)
+    tiny_gains = 0.5 * (1 - 1e-5) ** np.arange(8)  # below the 1e-4 relative threshold: no improvement
+    steady, noisy = np.full(8, 0.5), 0.5 + rng.uniform(0, 0.1, 20)
+    losses = np.concatenate([np.linspace(1.0, 0.5, 10), steady, tiny_gains, noisy, np.linspace(0.49, 0.2, 5),
+                             np.full(12, 0.2)])  # fmt: skip
+    for factor, patience in ((0.1, 3), (0.5, 0), (0.1, 50)):
+        ours = PlateauSchedule(factor, patience)
+        param = torch.nn.Parameter(torch.zeros(1))
+        opt = torch.optim.SGD([param], lr=1.0)
+        ref = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", factor=factor, patience=patience)
+        for i, loss in enumerate(losses):
+            ours.update(i, float(loss))
+            ref.step(float(loss))
+            lr = opt.param_groups[0]["lr"]
+            if lr > 1e-7:  # below, PyTorch skips changes under its eps (1e-8)
+                assert ours.scale == pytest.approx(lr, rel=1e-12), (factor, patience, i)
+    assert PlateauSchedule(0.1, 3).update(0, 1.0) is False
+
+
+def test_plateau_schedule_in_training_validates_cuts_and_resumes(tiny_data, tmp_path):
+    """train.lr_schedule "plateau": the validation loss is the mask MSE of `validation_pixels` (checked
+    against a direct render), the rates are the base rates times the schedule's scale, and a checkpoint
+    carries the schedule's state."""
+    dataset = load_dataset(tiny_data)
+    cfg = _cfg(iters=6)
+    t = cfg.train
+    t.lr_schedule, t.validate_every, t.plateau_patience, t.warmup_iters = "plateau", 2, 0, 0
+    t.validation_images, t.validation_resolution = 2, 16
+    (tmp_path / "run" / "checkpoints").mkdir(parents=True)
+    trainer = Trainer(cfg, dataset, out=tmp_path / "run", device="cpu", progress=False)
+    pix = trainer.validation_pixels()
+    w, h = trainer.data.width, trainer.data.height
+    stride = -(-max(w, h) // 16)
+    assert pix.shape == (2 * len(range(stride // 2, w, stride)) * len(range(stride // 2, h, stride)), 3)
+    assert sorted(set(pix[:, 0].tolist())) == [0, len(trainer.data) - 1]
+    # the loss against a direct render of the first image's pixels
+    first = pix[pix[:, 0] == 0]
+    frame = trainer.data.frames[0]
+    mask = trainer.model.render(frame.camera, frame.cable_lengths)["mask"]
+    direct = (mask[first[:, 2], first[:, 1]] - trainer.data.mask[0, first[:, 2], first[:, 1]].numpy()) ** 2
+    second = pix[pix[:, 0] != 0]
+    trainer._validation_pixels = first
+    assert trainer.validation_loss() == pytest.approx(float(direct.mean()), abs=2e-3)
+    trainer._validation_pixels = torch.cat([first, second])
+    # a schedule that has stalled once more than its patience cuts at the next validation
+    trainer.plateau.best = 0.0  # no loss can beat it
+    trainer.train(iters=2)
+    assert trainer.plateau.reductions == [2] and trainer.plateau.scale == pytest.approx(0.1)
+    trainer.step()
+    assert [g["lr"] for g in trainer.optimizer.param_groups] == pytest.approx(
+        [0.1 * g["base_lr"] for g in trainer.optimizer.param_groups]
+    )
+    trainer.iteration = 2
+    trainer.save_checkpoint()
+    again = Trainer(cfg, dataset, device="cpu", progress=False)
+    again.load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
+    assert again.plateau.state_dict() == trainer.plateau.state_dict()
+    model = again.train()
+    assert model.meta["validation"]["lr_cut_at"][0] == 2
+    assert [i for i, _ in model.meta["validation"]["loss"]] == [2, 4, 6]
+    with pytest.raises(ValueError, match="train.plateau_factor"):
+        cfg.train.plateau_factor = 1.0
+        cfg.train.__post_init__()

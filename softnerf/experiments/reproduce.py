@@ -169,6 +169,9 @@ class Budget:
             released code renders every pixel of one image per step, which a CPU cannot afford at
             200 px (40k rays); under the presets' few rays per step, mostly background, its relu field
             dies (docs/results/table2).
+        trbst_patience: validations (one per 100 steps) without improvement before the faithful TRBST
+            row's rate is cut tenfold; None: the released 50, which is sized for its runs of 10^5 steps
+            and never fires in a few thousand.
     """
 
     name: Annotated[PresetName, tyro.conf.arg(name="budget")]
@@ -186,6 +189,7 @@ class Budget:
     threads: int = 0
     figure_width: int = 320
     trbst_rays: int | None = None
+    trbst_patience: int | None = None
 
     def __post_init__(self) -> None:
         minimum = {
@@ -201,6 +205,7 @@ class Budget:
             "threads": 0,
             "figure_width": 1,
             "trbst_rays": 1,
+            "trbst_patience": 0,
         }
         for name, low in minimum.items():
             value = getattr(self, name)
@@ -229,9 +234,11 @@ BUDGETS: dict[str, Budget] = {
 
 
 # ---------------------------------------------------------------- configs
-def row_config(row: str, base: Config, trbst_rays: int | None = None) -> Config:
-    """The config of one row of Table II from the budget's (scaled) preset; `trbst_rays` (the budget's)
-    sets the faithful TRBST row's rays per step."""
+def row_config(
+    row: str, base: Config, trbst_rays: int | None = None, trbst_patience: int | None = None
+) -> Config:
+    """The config of one row of Table II from the budget's (scaled) preset; `trbst_rays` and
+    `trbst_patience` (the budget's) set the faithful TRBST row's rays per step and plateau patience."""
     if row not in ROWS:
         raise ValueError(f"methods: unknown row {row!r}; choose from {', '.join(ROWS)}")
     cfg = ROWS[row](base)
@@ -239,6 +246,8 @@ def row_config(row: str, base: Config, trbst_rays: int | None = None) -> Config:
         # the row has no error-guided rays (FAITHFUL_TRAIN), so their count only has to fit
         n_error = min(cfg.train.n_error_rays, trbst_rays)
         cfg.train = dataclasses.replace(cfg.train, rays_per_image=trbst_rays, n_error_rays=n_error)
+    if row == "trbst_faithful" and trbst_patience is not None:
+        cfg.train = dataclasses.replace(cfg.train, plateau_patience=trbst_patience)
     return cfg
 
 
@@ -419,7 +428,7 @@ def train_method(
 ) -> dict[str, Any]:
     """Train one row of Table II into `run` with the curve callback, evaluate it on the test split,
     and return (and write as run/reproduce.json) its record: times, curve, metrics."""
-    cfg = row_config(method, plan.base, plan.budget.trbst_rays)
+    cfg = row_config(method, plan.base, plan.budget.trbst_rays, plan.budget.trbst_patience)
     started = _now()
     run.mkdir(parents=True, exist_ok=False)
     cfg.save(run / "config.json")
@@ -808,7 +817,9 @@ def reproduce(
             for method in methods:
                 rel = run_folder(method, s, len(all_seeds))
                 run = out / rel
-                cfg = row_config(method, plans[s].base, plans[s].budget.trbst_rays)
+                cfg = row_config(
+                    method, plans[s].base, plans[s].budget.trbst_rays, plans[s].budget.trbst_patience
+                )
                 record = _reusable(run, method, cfg, data) if resume else None
                 if record is not None:
                     reused.append(record)

@@ -48,8 +48,9 @@ ROW_COLORS = {
 ROW_NOTES = {
     "trbst_faithful": "TRBST as its released code (H-Y-H-Y-H/SelfSimRobot) does it: its layers, inputs, "
     "raw value and relu density, MSE, sampling, Adam at 5e-4 with a centre crop for 200 steps, a dead "
-    "field re-drawn at initialisation and restarted during training; its level from the training masks. "
-    "Not reproduced: whole-image batches{rays} and the plateau schedule (`TRBSTConfig.faithful`).",
+    "field re-drawn at initialisation and restarted during training, its rate cut tenfold on a plateau of "
+    "the validation loss (validated on training images); its level from the training masks. Not "
+    "reproduced: whole-image batches{rays}{patience} and the early stop (`TRBSTConfig.faithful`).",
     "trbst": "TRBST runs here with two changes of ours, without which it learned nothing at this budget: "
     "softplus for relu in its density, and the BCE silhouette loss of Eq. 8 for its MSE (`TRBSTConfig`).",
 }
@@ -532,10 +533,15 @@ def _views_text(budget: Mapping[str, Any]) -> str:
 
 
 def _row_note(method: str, budget: Mapping[str, Any]) -> str:
-    """ROW_NOTES[method], with the faithful TRBST row's rays per step (`Budget.trbst_rays`)."""
-    rays = budget.get("trbst_rays")
+    """ROW_NOTES[method], with the faithful TRBST row's rays per step and plateau patience
+    (`Budget.trbst_rays`, `Budget.trbst_patience`) where the budget changes them."""
+    rays, patience = budget.get("trbst_rays"), budget.get("trbst_patience")
     rays_text = f" (here {rays} rays per step, `--trbst-rays`)" if rays else ""
-    return ROW_NOTES.get(method, "").replace("{rays}", rays_text)
+    patience_text = (
+        f", the plateau patience of 50 validations (here {patience}, `--trbst-patience`)"
+        if patience is not None else ""
+    )  # fmt: skip
+    return ROW_NOTES.get(method, "").replace("{rays}", rays_text).replace("{patience}", patience_text)
 
 
 def render_report(results: Mapping[str, Any]) -> str:

@@ -10,7 +10,9 @@ Schedule (all in `TrainConfig`):
 - `config_error_share` of each step's images (ours; 0 in the paper) are drawn by their configuration's
   running mask error (`ConfigErrorSampler`), the rest uniformly;
 - hash levels switched on coarse to fine: start_levels, one more every level_every iterations;
-- Adam, linear warm-up then cosine decay of the learning rates; NeuS cos-annealing over cos_anneal_iters.
+- Adam, linear warm-up then cosine decay of the learning rates (or, with `lr_schedule` "plateau", a
+  constant rate cut tenfold whenever a validation loss stalls: `PlateauSchedule`); NeuS cos-annealing
+  over cos_anneal_iters.
 
 A run folder is crash-safe: `train_run` holds RUN/.lock (a second training into it is refused, naming
 the holder's PID); checkpoints are written atomically, the one before kept as checkpoints/prev.pt;
@@ -64,6 +66,7 @@ from softnerf.utils import (
     fault_point,
     fsync_dir,
     hold_lock,
+    pick_evenly,
     resolve_device,
     setup_cpu,
     temp_name,
@@ -128,6 +131,48 @@ class StepStats:
     mask: float
     psnr: float
     mask_error: float
+
+
+class PlateauSchedule:
+    """`train.lr_schedule` "plateau", the rule of PyTorch's ReduceLROnPlateau in "min" mode (a relative
+    improvement threshold of 1e-4, no cooldown), which TRBST's released trainer uses: the rates are
+    multiplied by `factor` once the validation loss has failed to beat its best for more than `patience`
+    validations in a row (PyTorch's floor, no change under 1e-8, only matters below that). Kept here,
+    not as the PyTorch object, because the trainer sets every group's rate itself each step (warm-up
+    times `scale`)."""
+
+    THRESHOLD = 1e-4
+
+    def __init__(self, factor: float, patience: int):
+        self.factor, self.patience = factor, patience
+        self.best = math.inf
+        self.bad = 0  # validations in a row without an improvement
+        self.scale = 1.0
+        self.history: list[tuple[int, float]] = []  # (iteration, validation loss)
+        self.reductions: list[int] = []  # the iterations at which the rates were cut
+
+    def update(self, iteration: int, loss: float) -> bool:
+        """Record a validation loss; True when it cuts the rates."""
+        self.history.append((iteration, loss))
+        if loss < self.best * (1 - self.THRESHOLD):
+            self.best, self.bad = loss, 0
+        else:
+            self.bad += 1
+        if self.bad <= self.patience:
+            return False
+        self.scale *= self.factor
+        self.bad = 0
+        self.reductions.append(iteration)
+        return True
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"best": self.best, "bad": self.bad, "scale": self.scale, "history": list(self.history),
+                "reductions": list(self.reductions)}  # fmt: skip
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.best, self.bad, self.scale = float(state["best"]), int(state["bad"]), float(state["scale"])
+        self.history = [(int(i), float(v)) for i, v in state["history"]]
+        self.reductions = [int(i) for i in state["reductions"]]
 
 
 class Trainer:
@@ -201,6 +246,10 @@ class Trainer:
             if params:
                 groups.append({"params": params, "lr": lr, "base_lr": lr})
         self.optimizer = torch.optim.Adam(groups, betas=(0.9, self.tcfg.adam_beta2))
+        self.plateau = (
+            PlateauSchedule(t.plateau_factor, t.plateau_patience) if t.lr_schedule == "plateau" else None
+        )
+        self._validation_pixels: torch.Tensor | None = None
         self.iteration = 0
         self.elapsed = 0.0
         self.callbacks: list[Any] = []  # f(trainer) called every log_every iterations
@@ -247,7 +296,9 @@ class Trainer:
     def lr_factor(self, it: int) -> float:
         t = self.tcfg
         if it < t.warmup_iters:
-            return (it + 1) / t.warmup_iters
+            return (it + 1) / t.warmup_iters * (self.plateau.scale if self.plateau else 1.0)
+        if self.plateau is not None:
+            return self.plateau.scale
         progress = min(1.0, (it - t.warmup_iters) / max(1, t.iters - t.warmup_iters))
         return t.lr_final_ratio + (1 - t.lr_final_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
 
@@ -334,6 +385,45 @@ class Trainer:
                 mask_error=float(ray_error.mean()),
             )  # fmt: skip
 
+    # -- validation (for `lr_schedule` "plateau") ---------------------------------------------------
+    def validation_pixels(self) -> torch.Tensor:
+        """(P, 3) (image, column, row) of the validation set: every pixel of `validation_images` training
+        images spread evenly over the dataset, on a grid of `validation_resolution` along the long side.
+        Training images, not held-out ones: our datasets keep their held-out settings for evaluation."""
+        if self._validation_pixels is None:
+            t = self.tcfg
+            stride = max(1, math.ceil(max(self.data.width, self.data.height) / t.validation_resolution))
+            cols = torch.arange(stride // 2, self.data.width, stride)
+            rows = torch.arange(stride // 2, self.data.height, stride)
+            grid = torch.stack(torch.meshgrid(cols, rows, indexing="xy"), -1).reshape(-1, 2)
+            images = pick_evenly(range(len(self.data)), t.validation_images)
+            self._validation_pixels = torch.cat(
+                [torch.cat([torch.full((grid.shape[0], 1), i), grid], 1) for i in images]
+            )
+        return self._validation_pixels
+
+    @torch.no_grad()
+    def validation_loss(self, chunk: int = 8192) -> float:
+        """The mask MSE of the model's render over `validation_pixels` (no gradients)."""
+        self.net.eval()
+        pix = self.validation_pixels()
+        total = 0.0
+        for b0 in range(0, pix.shape[0], chunk):
+            img, col, row = pix[b0 : b0 + chunk].unbind(-1)
+            o, d = pixel_rays(self.data.c2w[img], self.data.intrinsics[img], torch.stack([col, row], -1))
+            f_k = self.net.kinematic_features(self.data.cable_lengths[img].to(self.device))
+            mask, _ = self.net.render_mask(o.to(self.device), d.to(self.device), f_k)
+            total += float(((mask.cpu() - self.data.mask[img, row, col].float()) ** 2).sum())
+        self.net.train()
+        return total / pix.shape[0]
+
+    def maybe_validate(self) -> None:
+        if self.plateau is None or self.iteration % self.tcfg.validate_every != 0:
+            return
+        if self.plateau.update(self.iteration, self.validation_loss()):
+            log.info("%s: the validation loss stalled; learning rates x%g at iteration %d (now x%g)",
+                     self.net.name, self.tcfg.plateau_factor, self.iteration, self.plateau.scale)  # fmt: skip
+
     # -- error maps (Sec. II-C) ------------------------------------------------------------------
     @torch.no_grad()
     def render_masks_down(self, image_ids: torch.Tensor, sampler: Any = None) -> torch.Tensor:
@@ -385,6 +475,7 @@ class Trainer:
             "torch_rng": torch.get_rng_state(),
             "error_sampler": self.error_sampler.state_dict(),
             **({"config_sampler": self.config_sampler.state_dict()} if self.config_sampler else {}),
+            **({"plateau": self.plateau.state_dict()} if self.plateau else {}),
         }
 
     def save_checkpoint(self) -> None:
@@ -419,6 +510,8 @@ class Trainer:
         self.error_sampler.load_state_dict(state["error_sampler"])
         if self.config_sampler is not None and "config_sampler" in state:
             self.config_sampler.load_state_dict(state["config_sampler"])
+        if self.plateau is not None and "plateau" in state:
+            self.plateau.load_state_dict(state["plateau"])
 
     # -- the loop --------------------------------------------------------------------------------
     def train(self, iters: int | None = None) -> SelfModel:
@@ -434,6 +527,7 @@ class Trainer:
             self.maybe_refresh_error_maps()
             stats = self.step()
             fault_point("train.step")
+            self.maybe_validate()
             self.elapsed += time.perf_counter() - t0
             acc.append(stats)
             bar.update(1)
@@ -453,6 +547,9 @@ class Trainer:
                 self.save_checkpoint()
         bar.close()
         self.net.eval()
+        if self.plateau is not None:
+            history, cuts = self.plateau.history, self.plateau.reductions
+            self.model.meta["validation"] = {"loss": history, "lr_cut_at": cuts}
         if self.out is not None:
             if self.iteration % t.checkpoint_every != 0:  # else just saved: prev.pt stays the one before
                 self.save_checkpoint()
@@ -464,6 +561,8 @@ class Trainer:
         """`train.restart_dead`: fresh field weights (the method's `reset_field`) and optimiser state."""
         self.net.reset_field()
         self.optimizer.state.clear()
+        if self.plateau is not None:  # the released trainer makes a new scheduler with the new optimiser
+            self.plateau.best, self.plateau.bad, self.plateau.scale = math.inf, 0, 1.0
         self.model.meta["dead_restarts"] = int(self.model.meta.get("dead_restarts", 0)) + 1
         log.warning("%s: the field died; restarted from fresh weights at iteration %d", self.net.name,
                     self.iteration)  # fmt: skip

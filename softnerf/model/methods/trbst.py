@@ -39,17 +39,22 @@ CANDIDATE_LEVELS = np.concatenate([np.geomspace(0.005, 0.1, 14, endpoint=False),
 MAX_REDRAWS = 1000  # train.py: n_restarts
 
 # The released training settings that `TrainConfig` has fields for, as `section.field` overrides (train.py:
-# Adam (0.9, 0.999) at a constant 5e-4, one image per step, its pixels uniform, from the image's centre
-# half for the first 200 steps). Not here, as the trainer has no switch for them: a whole image per
-# step (every pixel once; `bench reproduce --trbst-rays` sets the rays per step, W * H comes closest)
-# and ReduceLROnPlateau (factor 0.1, patience 20 validations) on the validation loss. Their restart
-# (fresh weights and optimiser when a validation loss equals the one before: a dead relu field) is
-# `train.restart_dead`, which checks the field itself (`is_dead`) at every log row and keeps the
-# iteration count.
+# Adam (0.9, 0.999) at 5e-4, one image per step, its pixels uniform, from the image's centre half for the
+# first 200 steps; ReduceLROnPlateau(factor=0.1, patience=50) stepped on the validation loss every 100
+# steps, `train.lr_schedule` "plateau", validated on training images here, on held-out ones there). Not
+# here, as the trainer has no switch for them: a whole image per step (every pixel once; `bench
+# reproduce --trbst-rays` sets the rays per step, W * H comes closest) and the early stop after 100
+# validations without a new best. Their restart (fresh weights and optimiser when a validation loss
+# equals the one before: a dead relu field) is `train.restart_dead`, which checks the field itself
+# (`is_dead`) at every log row and keeps the iteration count.
 FAITHFUL_TRAIN: dict[str, Any] = {
     "train.lr_mlp": 5e-4,
     "train.warmup_iters": 0,
     "train.lr_final_ratio": 1.0,
+    "train.lr_schedule": "plateau",
+    "train.plateau_factor": 0.1,
+    "train.plateau_patience": 50,
+    "train.validate_every": 100,
     "train.images_per_iter": 1,
     "train.error_guide": False,
     "train.box_rays": 0,
