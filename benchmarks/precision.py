@@ -16,6 +16,7 @@ Rows (each a config made from the `fast` preset, trained with `--iters` and its 
   arcs (`field.backbone`, model.backbone); `backbone_only`: the same with no F_k at the decoder;
   `backbone_12`: 12 arcs instead of 6; `backbone_lr`: the warp at 5x the MLPs' learning rate
   (`train.lr_backbone` 5e-3), `backbone_lr3` at 3x (3e-3);
+- `precise`: the `precise` preset (the same config as `backbone_lr3`, under its own preset name);
 - `box_error_map`: `fast` with the error maps on the silhouette's box, 8 x 8 blocks (`train.error_map`);
 - `cable_jitter`: `fast` with noise of 5 % of the range on each image's cable lengths (`train.cable_jitter`).
 
@@ -52,6 +53,7 @@ ROWS = {
     "backbone_12": ["--field.backbone", "--field.backbone-segments", "12"],
     "backbone_lr": ["--field.backbone", "--train.lr-backbone", "5e-3"],
     "backbone_lr3": ["--field.backbone", "--train.lr-backbone", "3e-3"],
+    "precise": ["--preset", "precise"],
     "box_error_map": ["--train.error-map", "box"],
     "cable_jitter": ["--train.cable-jitter", "0.05"],
 }  # fmt: skip

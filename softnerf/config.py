@@ -16,7 +16,7 @@ from typing import Any, Literal, get_args, get_type_hints
 
 from softnerf.utils import atomic_write_text
 
-PresetName = Literal["paper", "fast", "tiny"]
+PresetName = Literal["paper", "fast", "precise", "tiny"]
 
 
 def _check(prefix: str, obj: Any, rules: dict[str, tuple[Any, str]]) -> None:
@@ -477,6 +477,18 @@ def fast() -> Config:
     return cfg
 
 
+def precise() -> Config:
+    """`fast` with each point unbent along a cable-driven centre line before the hash grid
+    (`field.backbone`, beyond the paper) and that warp at three times the MLPs' learning rate: the
+    tip and the bends held-out cable settings are right far more often, at about 1.7x the time per step
+    (docs/results/precision.md, on both test robots)."""
+    cfg = fast()
+    cfg.preset = "precise"
+    cfg.field.backbone = True
+    cfg.train.lr_backbone = 3e-3
+    return cfg
+
+
 def tiny() -> Config:
     """Seconds on a CPU: for tests."""
     cfg = Config(preset="tiny")
@@ -513,7 +525,7 @@ def tiny() -> Config:
     return cfg
 
 
-PRESETS = {"paper": paper, "fast": fast, "tiny": tiny}
+PRESETS = {"paper": paper, "fast": fast, "precise": precise, "tiny": tiny}
 
 # the parts of the training schedule given in iterations, which `scale_schedule` scales with the total
 SCALED_SCHEDULE = ("warmup_iters", "coarse_iters", "cos_anneal_iters", "level_every", "error_refresh_every")

@@ -296,3 +296,11 @@ def test_a_fresh_training_places_the_backbone_on_the_simulated_trunk_and_fits_it
     monkeypatch.setattr(trainer_module, "estimate_backbone", no_hull)
     with pytest.raises(ValueError, match=f"{root}: field.backbone cannot be placed: no point"):
         Trainer(cfg, dataset, out=None, device="cpu", progress=False)
+
+
+def test_the_precise_preset_is_fast_with_the_backbone_warp_at_its_own_rate():
+    from softnerf.config import config_diff, preset
+
+    diff = {n: (a, b) for n, a, b in config_diff(preset("fast").to_dict(), preset("precise").to_dict())}
+    assert diff == {"preset": ("fast", "precise"), "field.backbone": (False, True),
+                    "train.lr_backbone": (None, 3e-3)}  # fmt: skip
