@@ -285,6 +285,19 @@ def test_a_fresh_training_places_the_backbone_on_the_simulated_trunk_and_fits_it
         base, axis, length = estimate(*args, **kwargs)
         return base, axis, 3 * length
 
+    norm, cell = trainer.net.norm, 2.0 / cfg.field.hash_grid.max_resolution
+
+    def just_past(*args, **kwargs):  # its straight end half a finest grid cell past the cube: no warning
+        base, axis, _ = estimate(*args, **kwargs)
+        b = norm.points(torch.as_tensor(base, dtype=torch.float32)).numpy()
+        a = np.asarray(axis, dtype=np.float64)
+        r = min(((1 + cell / 2) * np.sign(a[j]) - b[j]) / a[j] for j in range(3) if abs(a[j]) > 1e-9)
+        return base, axis, r * float(norm.scale) / 1.1  # the trainer's reach is 1.1 lengths
+
+    monkeypatch.setattr(trainer_module, "estimate_backbone", just_past)
+    with caplog.at_level(logging.WARNING, logger="softnerf"):
+        Trainer(cfg, dataset, out=None, device="cpu", progress=False)
+    assert "outside the hash grid's cube" not in caplog.text
     monkeypatch.setattr(trainer_module, "estimate_backbone", long_trunk)
     with caplog.at_level(logging.WARNING, logger="softnerf"):
         Trainer(cfg, dataset, out=None, device="cpu", progress=False)

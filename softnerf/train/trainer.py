@@ -284,12 +284,15 @@ class Trainer:
         length_n = reach / float(norm.scale)
         backbone.place(base_n, axis, length_n)
         outside = float(np.abs(base_n + axis * length_n).max()) - 1.0
-        if outside > 0:  # the grid clamps its input to the cube: past it, every point has its face's features
+        # the grid clamps its input to the cube: past it, every point has its face's features; less than
+        # one cell of the finest level past the face is within the grid's own interpolation
+        cell = 2.0 / self.cfg.field.hash_grid.max_resolution
+        if outside > cell:
             log.warning(
                 "%s: field.backbone: the straight canonical trunk (%.3f m from the base along its rest axis) "
-                "ends %.3f m outside the hash grid's cube; its tip will be blurred there. Enlarge "
+                "ends %.1f mm outside the hash grid's cube; its tip will be blurred there. Enlarge "
                 "scene_box in transforms.json along that axis.",
-                dataset_root, reach, outside * float(norm.scale),
+                dataset_root, reach, 1000.0 * outside * float(norm.scale),
             )  # fmt: skip
 
     # -- schedules -------------------------------------------------------------------------------
