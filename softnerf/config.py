@@ -480,7 +480,7 @@ def fast() -> Config:
 def precise() -> Config:
     """`fast` with each point unbent along a cable-driven centre line before the hash grid
     (`field.backbone`, beyond the paper) and that warp at three times the MLPs' learning rate: the
-    tip and the bends held-out cable settings are right far more often, at about 1.7x the time per step
+    tip and the bends held-out cable settings are right far more often, at 1.7-2.4x the time per step
     (docs/results/precision.md, on both test robots)."""
     cfg = fast()
     cfg.preset = "precise"
