@@ -479,9 +479,9 @@ def fast() -> Config:
 
 def precise() -> Config:
     """`fast` with each point unbent along a cable-driven centre line before the hash grid
-    (`field.backbone`, beyond the paper) and that warp at three times the MLPs' learning rate: the
-    tip and the bends held-out cable settings are right far more often, at 1.7-2.4x the time per step
-    (docs/results/precision.md, on both test robots)."""
+    (`field.backbone`, beyond the paper) and that warp at three times the MLPs' learning rate: the tip
+    and the bends of cable settings it was not trained on come out right far more often, at 1.7-2.4x
+    the time per step (docs/results/precision.md, on both test robots)."""
     cfg = fast()
     cfg.preset = "precise"
     cfg.field.backbone = True
