@@ -350,7 +350,8 @@ def test_rows_are_configs_of_the_base():
     assert faithful.trbst == TRBSTConfig.faithful(pos_frequencies=4, cmd_frequencies=2, branch_width=32)
     assert faithful.trbst.level_from == "masks" and faithful.train.lr_mlp == 5e-4
     assert faithful.train.center_crop_iters == 200 and faithful.train.adam_beta2 == 0.999
-    assert faithful.train.lr_schedule == "plateau" and faithful.train.plateau_patience == 50
+    assert faithful.train.lr_schedule == "plateau" and faithful.train.plateau_patience == 20
+    assert faithful.train.validate_every == 1000
     for cfg in cfgs.values():  # nothing else changes, and the base is left as it was
         assert cfg.field == base.field and cfg.render == base.render and cfg.train.iters == base.train.iters
     assert base.train.error_guide is True and base.method == "softnerf"
@@ -364,26 +365,34 @@ def test_the_faithful_rows_report_note_names_its_rays_per_step():
     )
     assert "whole-image batches and the early stop" in _row_note("trbst_faithful", {"trbst_rays": None})
     assert "rays" not in _row_note("trbst", {"trbst_rays": 2048})
-    note = _row_note("trbst_faithful", {"trbst_rays": None, "trbst_patience": 5})
-    assert "batches, the plateau patience of 50 validations (here 5, `--trbst-patience`) and the" in note
+    note = _row_note("trbst_faithful", {"trbst_rays": None, "trbst_patience": 5, "trbst_validate_every": 100})
+    assert "batches, the plateau patience of 20 validations 1000 steps apart (here 5 x 100, `--trbst" in note
+    assert "(here 20 x 250" in _row_note("trbst_faithful", {"trbst_validate_every": 250})
 
 
 def test_trbst_rays_set_only_the_faithful_rows_rays_per_step():
     base = preset("tiny")  # 64 rays per image, 32 of them error-guided once the maps exist
-    faithful = row_config("trbst_faithful", base, trbst_rays=16)
+    tiny_budget = BUDGETS["tiny"]
+
+    def budget(**kw):
+        return dataclasses.replace(tiny_budget, **kw)
+
+    faithful = row_config("trbst_faithful", base, budget(trbst_rays=16))
     assert faithful.train.rays_per_image == 16 and faithful.train.n_error_rays == 16
-    assert row_config("trbst_faithful", base, trbst_rays=4096).train.rays_per_image == 4096
+    assert row_config("trbst_faithful", base, budget(trbst_rays=4096)).train.rays_per_image == 4096
     for row in ("trbst", "softnerf"):  # the other rows keep the preset's
-        assert row_config(row, base, trbst_rays=16).train.rays_per_image == base.train.rays_per_image
+        assert row_config(row, base, budget(trbst_rays=16)).train.rays_per_image == base.train.rays_per_image
     assert row_config("trbst_faithful", base).train.rays_per_image == base.train.rays_per_image
     with pytest.raises(ValueError, match="budget.trbst_rays"):
-        dataclasses.replace(BUDGETS["tiny"], trbst_rays=0)
-    # the patience likewise: the faithful row only; the released 50 by default
-    assert row_config("trbst_faithful", base, trbst_patience=3).train.plateau_patience == 3
-    assert row_config("trbst_faithful", base).train.plateau_patience == 50
-    assert row_config("trbst", base, trbst_patience=3).train.lr_schedule == "cosine"
-    with pytest.raises(ValueError, match="budget.trbst_patience"):
-        dataclasses.replace(BUDGETS["tiny"], trbst_patience=-1)
+        budget(trbst_rays=0)
+    # the plateau schedule likewise: the faithful row only; the released 20 x 1000 steps by default
+    short = row_config("trbst_faithful", base, budget(trbst_patience=3, trbst_validate_every=100)).train
+    assert (short.plateau_patience, short.validate_every, short.rays_per_image) == (3, 100, 64)
+    assert row_config("trbst_faithful", base, tiny_budget).train.plateau_patience == 20
+    assert row_config("trbst", base, budget(trbst_patience=3)).train.lr_schedule == "cosine"
+    for name in ("trbst_patience", "trbst_validate_every"):
+        with pytest.raises(ValueError, match=f"budget.{name}"):
+            budget(**{name: -1})
 
 
 def test_bench_options_come_from_the_budget_named_by_budget(capsys):

@@ -169,9 +169,11 @@ class Budget:
             released code renders every pixel of one image per step, which a CPU cannot afford at
             200 px (40k rays); under the presets' few rays per step, mostly background, its relu field
             dies (docs/results/table2).
-        trbst_patience: validations (one per 100 steps) without improvement before the faithful TRBST
-            row's rate is cut tenfold; None: the released 50, which is sized for its runs of 10^5 steps
-            and never fires in a few thousand.
+        trbst_patience: validations without improvement before the faithful TRBST row's rate is cut
+            tenfold; None: the released 20.
+        trbst_validate_every: steps between that row's validations; None: the released 1000. The
+            released schedule (20 x 1000 steps) is sized for its runs of 10^5 steps and never fires in
+            a few thousand.
     """
 
     name: Annotated[PresetName, tyro.conf.arg(name="budget")]
@@ -190,6 +192,7 @@ class Budget:
     figure_width: int = 320
     trbst_rays: int | None = None
     trbst_patience: int | None = None
+    trbst_validate_every: int | None = None
 
     def __post_init__(self) -> None:
         minimum = {
@@ -206,6 +209,7 @@ class Budget:
             "figure_width": 1,
             "trbst_rays": 1,
             "trbst_patience": 0,
+            "trbst_validate_every": 1,
         }
         for name, low in minimum.items():
             value = getattr(self, name)
@@ -234,20 +238,26 @@ BUDGETS: dict[str, Budget] = {
 
 
 # ---------------------------------------------------------------- configs
-def row_config(
-    row: str, base: Config, trbst_rays: int | None = None, trbst_patience: int | None = None
-) -> Config:
-    """The config of one row of Table II from the budget's (scaled) preset; `trbst_rays` and
-    `trbst_patience` (the budget's) set the faithful TRBST row's rays per step and plateau patience."""
+def row_config(row: str, base: Config, budget: Budget | None = None) -> Config:
+    """The config of one row of Table II from the budget's (scaled) preset; the budget's `trbst_rays`,
+    `trbst_patience` and `trbst_validate_every` set the faithful TRBST row's rays per step and plateau
+    schedule."""
     if row not in ROWS:
         raise ValueError(f"methods: unknown row {row!r}; choose from {', '.join(ROWS)}")
     cfg = ROWS[row](base)
-    if row == "trbst_faithful" and trbst_rays is not None:
+    if row != "trbst_faithful" or budget is None:
+        return cfg
+    changes: dict[str, Any] = {}
+    if budget.trbst_rays is not None:
         # the row has no error-guided rays (FAITHFUL_TRAIN), so their count only has to fit
-        n_error = min(cfg.train.n_error_rays, trbst_rays)
-        cfg.train = dataclasses.replace(cfg.train, rays_per_image=trbst_rays, n_error_rays=n_error)
-    if row == "trbst_faithful" and trbst_patience is not None:
-        cfg.train = dataclasses.replace(cfg.train, plateau_patience=trbst_patience)
+        changes.update(
+            rays_per_image=budget.trbst_rays, n_error_rays=min(cfg.train.n_error_rays, budget.trbst_rays)
+        )
+    if budget.trbst_patience is not None:
+        changes["plateau_patience"] = budget.trbst_patience
+    if budget.trbst_validate_every is not None:
+        changes["validate_every"] = budget.trbst_validate_every
+    cfg.train = dataclasses.replace(cfg.train, **changes)
     return cfg
 
 
@@ -428,7 +438,7 @@ def train_method(
 ) -> dict[str, Any]:
     """Train one row of Table II into `run` with the curve callback, evaluate it on the test split,
     and return (and write as run/reproduce.json) its record: times, curve, metrics."""
-    cfg = row_config(method, plan.base, plan.budget.trbst_rays, plan.budget.trbst_patience)
+    cfg = row_config(method, plan.base, plan.budget)
     started = _now()
     run.mkdir(parents=True, exist_ok=False)
     cfg.save(run / "config.json")
@@ -817,9 +827,7 @@ def reproduce(
             for method in methods:
                 rel = run_folder(method, s, len(all_seeds))
                 run = out / rel
-                cfg = row_config(
-                    method, plans[s].base, plans[s].budget.trbst_rays, plans[s].budget.trbst_patience
-                )
+                cfg = row_config(method, plans[s].base, plans[s].budget)
                 record = _reusable(run, method, cfg, data) if resume else None
                 if record is not None:
                     reused.append(record)

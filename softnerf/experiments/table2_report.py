@@ -533,14 +533,18 @@ def _views_text(budget: Mapping[str, Any]) -> str:
 
 
 def _row_note(method: str, budget: Mapping[str, Any]) -> str:
-    """ROW_NOTES[method], with the faithful TRBST row's rays per step and plateau patience
-    (`Budget.trbst_rays`, `Budget.trbst_patience`) where the budget changes them."""
-    rays, patience = budget.get("trbst_rays"), budget.get("trbst_patience")
+    """ROW_NOTES[method], with the faithful TRBST row's rays per step and plateau schedule where the
+    budget changes them (`Budget.trbst_rays`, `trbst_patience`, `trbst_validate_every`)."""
+    rays = budget.get("trbst_rays")
+    patience, every = budget.get("trbst_patience"), budget.get("trbst_validate_every")
     rays_text = f" (here {rays} rays per step, `--trbst-rays`)" if rays else ""
-    patience_text = (
-        f", the plateau patience of 50 validations (here {patience}, `--trbst-patience`)"
-        if patience is not None else ""
-    )  # fmt: skip
+    patience_text = ""
+    if patience is not None or every is not None:
+        here = f"{20 if patience is None else patience} x {1000 if every is None else every}"
+        patience_text = (
+            f", the plateau patience of 20 validations 1000 steps apart (here {here}, `--trbst-patience`, "
+            "`--trbst-validate-every`)"
+        )
     return ROW_NOTES.get(method, "").replace("{rays}", rays_text).replace("{patience}", patience_text)
 
 

@@ -40,8 +40,9 @@ MAX_REDRAWS = 1000  # train.py: n_restarts
 
 # The released training settings that `TrainConfig` has fields for, as `section.field` overrides (train.py:
 # Adam (0.9, 0.999) at 5e-4, one image per step, its pixels uniform, from the image's centre half for the
-# first 200 steps; ReduceLROnPlateau(factor=0.1, patience=50) stepped on the validation loss every 100
-# steps, `train.lr_schedule` "plateau", validated on training images here, on held-out ones there). Not
+# first 200 steps; ReduceLROnPlateau(factor=0.1, patience=20) stepped on the validation loss every 1000
+# steps, `train.lr_schedule` "plateau", validated on training images here, on held-out ones there; the
+# older train.py of c965532 had patience 50 every 100 steps). Not
 # here, as the trainer has no switch for them: a whole image per step (every pixel once; `bench
 # reproduce --trbst-rays` sets the rays per step, W * H comes closest) and the early stop after 100
 # validations without a new best. Their restart (fresh weights and optimiser when a validation loss
@@ -53,8 +54,8 @@ FAITHFUL_TRAIN: dict[str, Any] = {
     "train.lr_final_ratio": 1.0,
     "train.lr_schedule": "plateau",
     "train.plateau_factor": 0.1,
-    "train.plateau_patience": 50,
-    "train.validate_every": 100,
+    "train.plateau_patience": 20,
+    "train.validate_every": 1000,
     "train.images_per_iter": 1,
     "train.error_guide": False,
     "train.box_rays": 0,
