@@ -260,7 +260,8 @@ class TrainConfig:
     # after the warm-up: "cosine" decay to lr * lr_final_ratio; "plateau" (TRBST's released trainer) keeps
     # the rates and multiplies them by plateau_factor each time the validation loss (mask MSE on every
     # pixel of validation_images training images at validation_resolution, every validate_every
-    # iterations) has not improved for more than plateau_patience validations
+    # iterations) has not improved for more than plateau_patience validations (the defaults: 50
+    # validations 100 steps apart, as in c965532's train.py; the faithful TRBST row uses its later 20 x 1000)
     lr_schedule: Literal["cosine", "plateau"] = "cosine"
     lr_final_ratio: float = 0.05
     plateau_factor: float = 0.1
