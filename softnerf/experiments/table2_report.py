@@ -30,6 +30,7 @@ from scipy import stats
 from softnerf.eval.metrics import HIGHER_IS_BETTER, MASK_KEYS
 from softnerf.eval.plots import save_figure
 from softnerf.eval.report import DIRTY_SUFFIX, format_value, markdown_table
+from softnerf.model.methods.trbst import FAITHFUL_TRAIN
 from softnerf.utils import atomic_write_text
 
 ROW_LABELS = {
@@ -540,10 +541,11 @@ def _row_note(method: str, budget: Mapping[str, Any]) -> str:
     rays_text = f" (here {rays} rays per step, `--trbst-rays`)" if rays else ""
     patience_text = ""
     if patience is not None or every is not None:
-        here = f"{20 if patience is None else patience} x {1000 if every is None else every}"
+        released = FAITHFUL_TRAIN["train.plateau_patience"], FAITHFUL_TRAIN["train.validate_every"]
+        here = f"{released[0] if patience is None else patience} x {released[1] if every is None else every}"
         patience_text = (
-            f", the plateau patience of 20 validations 1000 steps apart (here {here}, `--trbst-patience`, "
-            "`--trbst-validate-every`)"
+            f", the plateau patience of {released[0]} validations {released[1]} steps apart (here {here}, "
+            "`--trbst-patience`, `--trbst-validate-every`)"
         )
     return ROW_NOTES.get(method, "").replace("{rays}", rays_text).replace("{patience}", patience_text)
 

@@ -36,6 +36,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -145,11 +146,15 @@ class PlateauSchedule:
 
     def __init__(self, factor: float, patience: int):
         self.factor, self.patience = factor, patience
+        self.history: list[tuple[int, float]] = []  # (iteration, validation loss)
+        self.reductions: list[int] = []  # the iterations at which the rates were cut
+        self.restart()
+
+    def restart(self) -> None:
+        """The schedule of a fresh optimiser: no best yet, the full rate; the record is kept."""
         self.best = math.inf
         self.bad = 0  # validations in a row without an improvement
         self.scale = 1.0
-        self.history: list[tuple[int, float]] = []  # (iteration, validation loss)
-        self.reductions: list[int] = []  # the iterations at which the rates were cut
 
     def update(self, iteration: int, loss: float) -> bool:
         """Record a validation loss; True when it cuts the rates."""
@@ -405,20 +410,14 @@ class Trainer:
             )
         return self._validation_pixels
 
-    @torch.no_grad()
-    def validation_loss(self, chunk: int = 8192) -> float:
-        """The mask MSE of the model's render over `validation_pixels` (no gradients)."""
-        self.net.eval()
+    def validation_loss(self) -> float:
+        """The mask MSE of the model's render over `validation_pixels`, one image at a time through
+        `render_masks_down` (no gradients)."""
         pix = self.validation_pixels()
-        total = 0.0
-        for b0 in range(0, pix.shape[0], chunk):
-            img, col, row = pix[b0 : b0 + chunk].unbind(-1)
-            o, d = pixel_rays(self.data.c2w[img], self.data.intrinsics[img], torch.stack([col, row], -1))
-            f_k = self.net.kinematic_features(self.data.cable_lengths[img].to(self.device))
-            mask, _ = self.net.render_mask(o.to(self.device), d.to(self.device), f_k)
-            total += float(((mask.cpu() - self.data.mask[img, row, col].float()) ** 2).sum())
-        self.net.train()
-        return total / pix.shape[0]
+        grids = {int(i): pix[pix[:, 0] == i, 1:] for i in pix[:, 0].unique()}
+        rendered = self.render_masks_down(torch.tensor(list(grids)), SimpleNamespace(block_pixels=grids.get))
+        truth = torch.stack([self.data.mask[i, grid[:, 1], grid[:, 0]] for i, grid in grids.items()]).float()
+        return float(((rendered - truth) ** 2).mean())
 
     def maybe_validate(self) -> None:
         if self.plateau is None or self.iteration % self.tcfg.validate_every != 0:
@@ -430,9 +429,10 @@ class Trainer:
     # -- error maps (Sec. II-C) ------------------------------------------------------------------
     @torch.no_grad()
     def render_masks_down(self, image_ids: torch.Tensor, sampler: Any = None) -> torch.Tensor:
-        """The model's masks of the given images through the centres of an error map's blocks (default
-        the training's, `error_sampler`), (len, h * w). Rendered from the SDF at the samples' section
-        ends with Eq. 6 directly (no gradients needed)."""
+        """The model's masks of the given images through the pixels `sampler.block_pixels(i)` gives:
+        the centres of an error map's blocks (default the training's, `error_sampler`), (len, h * w), or
+        the validation's grid. Rendered from the SDF at the samples' section ends with Eq. 6 directly
+        (no gradients needed)."""
         self.net.eval()
         sampler = self.error_sampler if sampler is None else sampler
         out = []
@@ -565,7 +565,7 @@ class Trainer:
         self.net.reset_field()
         self.optimizer.state.clear()
         if self.plateau is not None:  # the released trainer makes a new scheduler with the new optimiser
-            self.plateau.best, self.plateau.bad, self.plateau.scale = math.inf, 0, 1.0
+            self.plateau.restart()
         self.model.meta["dead_restarts"] = int(self.model.meta.get("dead_restarts", 0)) + 1
         log.warning("%s: the field died; restarted from fresh weights at iteration %d", self.net.name,
                     self.iteration)  # fmt: skip
