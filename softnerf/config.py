@@ -269,6 +269,9 @@ class TrainConfig:
     validate_every: int = 100
     validation_images: int = 4
     validation_resolution: int = 100  # pixels along the image's long side
+    # stop the run once that validation loss has not set a new best for more than this many validations
+    # in a row (0: never; TRBST's released trainer: 100, `train.trainer.EarlyStop`)
+    early_stop_patience: int = 0
     rays_per_image: int = 256  # 64 error-guided + 192 uniform (Sec. II-C)
     images_per_iter: int = 1  # the paper: one image's rays per iteration
     w_color: float = 1.0  # Eq. 9
@@ -330,7 +333,7 @@ class TrainConfig:
                 "log_every", "checkpoint_every", "level_every", "start_levels")},
             **{k: (_at_least(0), "an integer >= 0") for k in (
                 "warmup_iters", "cos_anneal_iters", "coarse_iters", "error_refresh_images", "seed",
-                "threads", "plateau_patience")},
+                "threads", "plateau_patience", "early_stop_patience")},
             **{k: (_positive, "a number > 0") for k in ("lr", "lr_mlp", "fd_eps")},
             **{k: (_non_negative, "a number >= 0") for k in (
                 "w_color", "w_eikonal", "w_mask", "w_mask_sdf", "error_floor", "cable_jitter")},

@@ -723,3 +723,24 @@ def test_demo_report_shows_predicted_against_true_shapes_and_the_sorted_table(tm
     assert all(f"]({n})" in text for n in names)
     assert text.index("| 1 | inf |") < text.index("| 0 | 57.9 |") < text.index("| **mean** | 57.9 |")
     assert "tip error: mean 57.9 mm, median inf mm, worst inf mm (config 1)" in text
+
+
+def test_cable_coverage_on_a_square_and_a_triangle():
+    """Nearest training setting and convex-hull membership in the normalised cable space, against
+    closed forms: the corners of a square hold its centre at sqrt(2) from each corner; a point past an
+    edge, or off a triangle's plane, is outside."""
+    from softnerf.eval import cable_coverage
+
+    rng = np.array([[0.1, 0.2], [0.1, 0.2]])  # metres; normalised: 0.1 -> -1, 0.2 -> 1
+    corners = np.array([[0.1, 0.1], [0.1, 0.2], [0.2, 0.1], [0.2, 0.2]])
+    cov = cable_coverage(corners, np.array([[0.15, 0.15], [0.2, 0.25], [0.2, 0.2]]), rng)
+    assert cov.inside.tolist() == [True, False, True]
+    assert cov.nearest == pytest.approx([math.sqrt(2.0), 1.0, 0.0])
+    rng3 = np.array([[0.0, 2.0]] * 3)  # normalised = metres - 1
+    triangle = np.array([[1.0, 1.0, 1.0], [2.0, 1.0, 1.0], [1.0, 2.0, 1.0]])  # (0,0,0), (1,0,0), (0,1,0)
+    queries = np.array([[1.25, 1.25, 1.0], [1.25, 1.25, 1.1], [1.6, 1.6, 1.0]])
+    cov = cable_coverage(triangle, queries, rng3)
+    assert cov.inside.tolist() == [True, False, False]
+    assert cov.nearest[1] == pytest.approx(math.sqrt(0.25**2 * 2 + 0.1**2))
+    with pytest.raises(ValueError, match="3 cables in training, 2 in the queries"):
+        cable_coverage(triangle, corners, rng3)

@@ -360,10 +360,10 @@ def test_rows_are_configs_of_the_base():
 
 
 def test_the_faithful_rows_report_note_names_its_rays_per_step():
-    assert "whole-image batches (here 2048 rays per step, `--trbst-rays`) and" in _row_note(
-        "trbst_faithful", {"trbst_rays": 2048}
+    assert _row_note("trbst_faithful", {"trbst_rays": 2048}).endswith(
+        "whole-image batches (here 2048 rays per step, `--trbst-rays`)."
     )
-    assert "whole-image batches and the early stop" in _row_note("trbst_faithful", {"trbst_rays": None})
+    assert _row_note("trbst_faithful", {"trbst_rays": None}).endswith("whole-image batches.")
     assert "rays" not in _row_note("trbst", {"trbst_rays": 2048})
     note = _row_note("trbst_faithful", {"trbst_rays": None, "trbst_patience": 5, "trbst_validate_every": 100})
     assert "batches, the plateau patience of 20 validations 1000 steps apart (here 5 x 100, `--trbst" in note

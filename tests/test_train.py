@@ -1,6 +1,7 @@
 """A tiny training end to end on a dataset the test simulates: it learns, it resumes, it refuses bad input."""
 
 import csv
+import math
 
 import numpy as np
 import pytest
@@ -401,6 +402,63 @@ def test_plateau_schedule_cuts_the_rate_as_pytorchs_reduce_on_plateau():
             if lr > 1e-7:  # below, PyTorch skips changes under its eps (1e-8)
                 assert ours.scale == pytest.approx(lr, rel=1e-12), (factor, patience, i)
     assert PlateauSchedule(0.1, 3).update(0, 1.0) is False
+
+
+def test_early_stop_follows_the_released_rule():
+    """EarlyStop against the released trainer's loop, written out: a validation PSNR above the best so far
+    resets the count, any other adds one, and the run ends once the count exceeds the patience. A lower
+    mask MSE is a higher PSNR, with no threshold: a gain of 1e-9 is a new best."""
+    from softnerf.train.trainer import EarlyStop
+
+    rng = np.random.default_rng(1)
+    losses = np.concatenate([np.linspace(0.5, 0.1, 6), 0.1 + rng.uniform(0, 0.05, 9), [0.1 - 1e-9],
+                             np.full(30, 0.2)])  # fmt: skip
+    for patience in (0, 2, 5, 10):
+        best_psnr, count, released_end = -math.inf, 0, None
+        for i, loss in enumerate(losses):
+            psnr = -10 * math.log10(loss)
+            if psnr > best_psnr:
+                best_psnr, count = psnr, 0
+            else:
+                count += 1
+            if count > patience:
+                released_end = i
+                break
+        ours = EarlyStop(patience)
+        ends = [i for i, loss in enumerate(losses) if ours.update(i, float(loss))]
+        assert released_end is not None and ends[0] == released_end == ours.stopped_at, patience
+    assert EarlyStop(3).update(0, 1.0) is False
+
+
+def test_early_stop_ends_the_run_and_a_resume_keeps_it_ended(tiny_data, tmp_path):
+    """train.early_stop_patience without a plateau schedule: the loss is validated, the run ends at the
+    validation that exceeds the patience (logged, checkpointed, saved with the record), and a resume of
+    the stopped run trains no further."""
+    dataset = load_dataset(tiny_data)
+    cfg = _cfg(iters=12)
+    t = cfg.train
+    t.early_stop_patience, t.validate_every, t.log_every = 1, 2, 3
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    trainer = Trainer(cfg, dataset, out=run, device="cpu", progress=False)
+    assert trainer.plateau is None
+    trainer.early_stop.best = 0.0  # no loss can beat it: the second validation ends the run
+    model = trainer.train()
+    assert trainer.iteration == 4 and trainer.stopped() and model.meta["iterations"] == 4
+    assert model.meta["validation"]["stopped_at"] == 4 and model.meta["validation"]["lr_cut_at"] == []
+    assert [i for i, _ in model.meta["validation"]["loss"]] == [2, 4]
+    with (run / "log.csv").open() as fh:  # the last row is the stop's
+        assert [int(r["iter"]) for r in csv.DictReader(fh)] == [3, 4]
+    again = Trainer(cfg, dataset, out=run, device="cpu", progress=False)
+    again.load_checkpoint(run / "checkpoints" / "last.pt")
+    assert again.early_stop.state_dict() == trainer.early_stop.state_dict()
+    again.train()
+    assert again.iteration == 4
+    # off by default, and checked
+    assert Trainer(_cfg(iters=1), dataset, device="cpu", progress=False).early_stop is None
+    with pytest.raises(ValueError, match="train.early_stop_patience"):
+        cfg.train.early_stop_patience = -1
+        cfg.train.__post_init__()
 
 
 def test_plateau_schedule_in_training_validates_cuts_and_resumes(tiny_data, tmp_path):

@@ -69,6 +69,7 @@ def test_faithful_config_and_its_checks():
     assert f.cmd_scale == pytest.approx(math.pi / 2) and f.occupancy_threshold == 0.1
     assert TRBSTConfig.faithful(branch_width=32).branch_width == 32
     assert FAITHFUL_TRAIN["train.lr_mlp"] == 5e-4 and FAITHFUL_TRAIN["train.lr_final_ratio"] == 1.0
+    assert FAITHFUL_TRAIN["train.early_stop_patience"] == 100  # train.py: Patience_threshold
     bad = [("architecture", "x"), ("level_from", "mesh"), ("cmd_scale", 0.0), ("encoding_pi", 1),
            ("init_density_bias", "a"), ("redraw_dead_init", None)]  # fmt: skip
     for field, value in bad:

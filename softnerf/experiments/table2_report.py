@@ -50,8 +50,9 @@ ROW_NOTES = {
     "trbst_faithful": "TRBST as its released code (H-Y-H-Y-H/SelfSimRobot) does it: its layers, inputs, "
     "raw value and relu density, MSE, sampling, Adam at 5e-4 with a centre crop for 200 steps, a dead "
     "field re-drawn at initialisation and restarted during training, its rate cut tenfold on a plateau of "
-    "the validation loss (validated on training images); its level from the training masks. Not "
-    "reproduced: whole-image batches{rays}{patience} and the early stop (`TRBSTConfig.faithful`).",
+    "the validation loss (validated on training images), the run ended after more than 100 validations "
+    "without a new best; its level from the training masks. Not reproduced "
+    "(`TRBSTConfig.faithful`): whole-image batches{rays}{patience}.",
     "trbst": "TRBST runs here with two changes of ours, without which it learned nothing at this budget: "
     "softplus for relu in its density, and the BCE silhouette loss of Eq. 8 for its MSE (`TRBSTConfig`).",
 }

@@ -12,7 +12,9 @@ Schedule (all in `TrainConfig`):
 - hash levels switched on coarse to fine: start_levels, one more every level_every iterations;
 - Adam, linear warm-up then cosine decay of the learning rates (or, with `lr_schedule` "plateau", a
   constant rate cut tenfold whenever a validation loss stalls: `PlateauSchedule`); NeuS cos-annealing
-  over cos_anneal_iters.
+  over cos_anneal_iters;
+- with `early_stop_patience`, the run ends once the validation loss has stopped setting new bests
+  (`EarlyStop`).
 
 A run folder is crash-safe: `train_run` holds RUN/.lock (a second training into it is refused, naming
 the holder's PID); checkpoints are written atomically, the one before kept as checkpoints/prev.pt;
@@ -146,7 +148,6 @@ class PlateauSchedule:
 
     def __init__(self, factor: float, patience: int):
         self.factor, self.patience = factor, patience
-        self.history: list[tuple[int, float]] = []  # (iteration, validation loss)
         self.reductions: list[int] = []  # the iterations at which the rates were cut
         self.restart()
 
@@ -157,8 +158,7 @@ class PlateauSchedule:
         self.scale = 1.0
 
     def update(self, iteration: int, loss: float) -> bool:
-        """Record a validation loss; True when it cuts the rates."""
-        self.history.append((iteration, loss))
+        """Take a validation loss; True when it cuts the rates."""
         if loss < self.best * (1 - self.THRESHOLD):
             self.best, self.bad = loss, 0
         else:
@@ -171,13 +171,44 @@ class PlateauSchedule:
         return True
 
     def state_dict(self) -> dict[str, Any]:
-        return {"best": self.best, "bad": self.bad, "scale": self.scale, "history": list(self.history),
-                "reductions": list(self.reductions)}  # fmt: skip
+        return {"best": self.best, "bad": self.bad, "scale": self.scale, "reductions": list(self.reductions)}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.best, self.bad, self.scale = float(state["best"]), int(state["bad"]), float(state["scale"])
-        self.history = [(int(i), float(v)) for i, v in state["history"]]
         self.reductions = [int(i) for i in state["reductions"]]
+
+
+class EarlyStop:
+    """`train.early_stop_patience`, the stopping rule of TRBST's released trainer: the run ends once the
+    validation loss has not set a new best for more than `patience` validations in a row. Any lower loss
+    is a new best (no threshold, unlike `PlateauSchedule`) and resets the count."""
+
+    def __init__(self, patience: int):
+        self.patience = patience
+        self.stopped_at: int | None = None  # the iteration the run ended at
+        self.restart()
+
+    def restart(self) -> None:
+        """The count of a fresh run (the released restart starts its count over)."""
+        self.best = math.inf
+        self.bad = 0
+
+    def update(self, iteration: int, loss: float) -> bool:
+        """Take a validation loss; True when the run is to end here."""
+        if loss < self.best:
+            self.best, self.bad = loss, 0
+        else:
+            self.bad += 1
+        if self.bad > self.patience and self.stopped_at is None:
+            self.stopped_at = iteration
+        return self.stopped_at is not None
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"best": self.best, "bad": self.bad, "stopped_at": self.stopped_at}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.best, self.bad = float(state["best"]), int(state["bad"])
+        self.stopped_at = None if state["stopped_at"] is None else int(state["stopped_at"])
 
 
 class Trainer:
@@ -254,6 +285,8 @@ class Trainer:
         self.plateau = (
             PlateauSchedule(t.plateau_factor, t.plateau_patience) if t.lr_schedule == "plateau" else None
         )
+        self.early_stop = EarlyStop(t.early_stop_patience) if t.early_stop_patience > 0 else None
+        self.validations: list[tuple[int, float]] = []  # (iteration, validation loss)
         self._validation_pixels: torch.Tensor | None = None
         self.iteration = 0
         self.elapsed = 0.0
@@ -393,7 +426,7 @@ class Trainer:
                 mask_error=float(ray_error.mean()),
             )  # fmt: skip
 
-    # -- validation (for `lr_schedule` "plateau") ---------------------------------------------------
+    # -- validation (for `lr_schedule` "plateau" and `early_stop_patience`) ---------------------------
     def validation_pixels(self) -> torch.Tensor:
         """(P, 3) (image, column, row) of the validation set: every pixel of `validation_images` training
         images spread evenly over the dataset, on a grid of `validation_resolution` along the long side.
@@ -419,12 +452,24 @@ class Trainer:
         truth = torch.stack([self.data.mask[i, grid[:, 1], grid[:, 0]] for i, grid in grids.items()]).float()
         return float(((rendered - truth) ** 2).mean())
 
-    def maybe_validate(self) -> None:
-        if self.plateau is None or self.iteration % self.tcfg.validate_every != 0:
-            return
-        if self.plateau.update(self.iteration, self.validation_loss()):
+    def maybe_validate(self) -> bool:
+        """Validate every `validate_every` iterations when a rule reads the loss; True: stop the run."""
+        if (self.plateau is None and self.early_stop is None) or self.iteration % self.tcfg.validate_every:
+            return False
+        loss = self.validation_loss()
+        self.validations.append((self.iteration, loss))
+        if self.plateau is not None and self.plateau.update(self.iteration, loss):
             log.info("%s: the validation loss stalled; learning rates x%g at iteration %d (now x%g)",
                      self.net.name, self.tcfg.plateau_factor, self.iteration, self.plateau.scale)  # fmt: skip
+        if self.early_stop is not None and self.early_stop.update(self.iteration, loss):
+            log.info("%s: no new best validation loss in %d validations; stopped at iteration %d",
+                     self.net.name, self.early_stop.bad, self.iteration)  # fmt: skip
+            return True
+        return False
+
+    def stopped(self) -> bool:
+        """Whether `early_stop_patience` has ended the run."""
+        return self.early_stop is not None and self.early_stop.stopped_at is not None
 
     # -- error maps (Sec. II-C) ------------------------------------------------------------------
     @torch.no_grad()
@@ -479,6 +524,8 @@ class Trainer:
             "error_sampler": self.error_sampler.state_dict(),
             **({"config_sampler": self.config_sampler.state_dict()} if self.config_sampler else {}),
             **({"plateau": self.plateau.state_dict()} if self.plateau else {}),
+            **({"early_stop": self.early_stop.state_dict()} if self.early_stop else {}),
+            "validations": list(self.validations),
         }
 
     def save_checkpoint(self) -> None:
@@ -515,6 +562,11 @@ class Trainer:
             self.config_sampler.load_state_dict(state["config_sampler"])
         if self.plateau is not None and "plateau" in state:
             self.plateau.load_state_dict(state["plateau"])
+        if self.early_stop is not None and "early_stop" in state:
+            self.early_stop.load_state_dict(state["early_stop"])
+        # before the record moved to the trainer, the plateau schedule kept it
+        record = state.get("validations", state.get("plateau", {}).get("history", []))
+        self.validations = [(int(i), float(v)) for i, v in record]
 
     # -- the loop --------------------------------------------------------------------------------
     def train(self, iters: int | None = None) -> SelfModel:
@@ -525,16 +577,16 @@ class Trainer:
             self._trim_log(log_path)
         bar = tqdm(total=total, initial=self.iteration, disable=not self.progress, dynamic_ncols=True)
         acc: list[StepStats] = []
-        while self.iteration < total:
+        while self.iteration < total and not self.stopped():
             t0 = time.perf_counter()  # elapsed counts the steps and the error-map renders
             self.maybe_refresh_error_maps()
             stats = self.step()
             fault_point("train.step")
-            self.maybe_validate()
+            stop = self.maybe_validate()
             self.elapsed += time.perf_counter() - t0
             acc.append(stats)
             bar.update(1)
-            if self.iteration % t.log_every == 0 or self.iteration == total:
+            if self.iteration % t.log_every == 0 or self.iteration == total or stop:
                 row = self.last_log_row = self._log_row(acc)
                 acc = []
                 bar.set_postfix(
@@ -550,9 +602,12 @@ class Trainer:
                 self.save_checkpoint()
         bar.close()
         self.net.eval()
-        if self.plateau is not None:
-            history, cuts = self.plateau.history, self.plateau.reductions
-            self.model.meta["validation"] = {"loss": history, "lr_cut_at": cuts}
+        if self.validations:
+            self.model.meta["validation"] = {
+                "loss": list(self.validations),
+                "lr_cut_at": list(self.plateau.reductions) if self.plateau else [],
+                "stopped_at": self.early_stop.stopped_at if self.early_stop else None,
+            }
         if self.out is not None:
             if self.iteration % t.checkpoint_every != 0:  # else just saved: prev.pt stays the one before
                 self.save_checkpoint()
@@ -566,6 +621,8 @@ class Trainer:
         self.optimizer.state.clear()
         if self.plateau is not None:  # the released trainer makes a new scheduler with the new optimiser
             self.plateau.restart()
+        if self.early_stop is not None:  # and starts its count over
+            self.early_stop.restart()
         self.model.meta["dead_restarts"] = int(self.model.meta.get("dead_restarts", 0)) + 1
         log.warning("%s: the field died; restarted from fresh weights at iteration %d", self.net.name,
                     self.iteration)  # fmt: skip

@@ -42,12 +42,12 @@ MAX_REDRAWS = 1000  # train.py: n_restarts
 # Adam (0.9, 0.999) at 5e-4, one image per step, its pixels uniform, from the image's centre half for the
 # first 200 steps; ReduceLROnPlateau(factor=0.1, patience=20) stepped on the validation loss every 1000
 # steps, `train.lr_schedule` "plateau", validated on training images here, on held-out ones there; the
-# older train.py of c965532 had patience 50 every 100 steps). Not here, as the trainer has no switch for
-# them: a whole image per step (every pixel once; `bench reproduce --trbst-rays` sets the rays per step,
-# W * H comes closest) and the early stop after 100 validations without a new best. Their restart
-# (fresh weights and optimiser when a validation loss equals the one before: a dead relu field) is
-# `train.restart_dead`, which checks the field itself (`is_dead`) at every log row and keeps the
-# iteration count.
+# older train.py of c965532 had patience 50 every 100 steps); the run ends after more than 100
+# validations without a new best (`train.early_stop_patience`). Not here, as the trainer has no switch
+# for it: a whole image per step (every pixel once; `bench reproduce --trbst-rays` sets the rays per
+# step, W * H comes closest). Their restart (fresh weights and optimiser when a validation loss equals
+# the one before: a dead relu field) is `train.restart_dead`, which checks the field itself (`is_dead`)
+# at every log row and keeps the iteration count.
 FAITHFUL_TRAIN: dict[str, Any] = {
     "train.lr_mlp": 5e-4,
     "train.warmup_iters": 0,
@@ -56,6 +56,7 @@ FAITHFUL_TRAIN: dict[str, Any] = {
     "train.plateau_factor": 0.1,
     "train.plateau_patience": 20,
     "train.validate_every": 1000,
+    "train.early_stop_patience": 100,
     "train.images_per_iter": 1,
     "train.error_guide": False,
     "train.box_rays": 0,
