@@ -1,13 +1,16 @@
 """Does the held-out tip error follow how far a setting lies from the training settings?
 (docs/results/precision.md)
 
-    .venv/bin/python benchmarks/cable_coverage.py DATA PRECISION_JSON [PRECISION_JSON ...] [--json FILE]
+    .venv/bin/python benchmarks/cable_coverage.py DATA [PRECISION_JSON ...] [--planning PLANNING_JSON ...]
+        [--json FILE]
 
 For each held-out setting of DATA: the distance to the nearest training setting and whether it lies in
 the training settings' convex hull, in the normalised cable space (`softnerf.eval.coverage`). For each
 row of each JSON written by benchmarks/precision.py on DATA: the tip error's median and worst inside
-and outside the hull, and its Spearman rank correlation with the nearest-setting distance. No training
-and no rendering: the tip errors are the JSON's own, per configuration.
+and outside the hull, and its Spearman rank correlation with the nearest-setting distance. For each
+JSON of benchmarks/planning.py: how many plans and how many of their true cable lengths lie inside the
+hull, and the plans' tip error by where the true lengths lie. No training and no rendering: the tip
+errors are the JSON's own.
 """
 
 from __future__ import annotations
@@ -35,7 +38,10 @@ def _cell(pair: list[float] | None) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("data", type=Path)
-    parser.add_argument("results", type=Path, nargs="+", help="JSON files of benchmarks/precision.py")
+    parser.add_argument("results", type=Path, nargs="*", help="JSON files of benchmarks/precision.py")
+    parser.add_argument(
+        "--planning", type=Path, nargs="*", default=[], help="JSON files of benchmarks/planning.py"
+    )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
     dataset = load_dataset(args.data)
@@ -43,8 +49,8 @@ def main() -> None:
     if not test:
         parser.error(f"{args.data}: the dataset has no test split")
     ids = sorted(test)
-    cov = cable_coverage(np.stack([train[i] for i in sorted(train)]), np.stack([test[i] for i in ids]),
-                         dataset.cable_length_range)  # fmt: skip
+    train_cables = np.stack([train[i] for i in sorted(train)])
+    cov = cable_coverage(train_cables, np.stack([test[i] for i in ids]), dataset.cable_length_range)
     out = {
         "benchmark": "cable_coverage",
         "data": str(args.data),
@@ -78,6 +84,26 @@ def main() -> None:
             out["rows"][f"{path.name}:{name}"] = record
             cells = [_cell(record["inside"]), _cell(record["outside"]), f"{record['spearman_nearest']:.2f}"]
             print(f"| {path.name} | {name} | {' | '.join(cells)} |")
+    for path in args.planning:
+        plans = json.loads(path.read_text())["rows"]
+        planned = cable_coverage(train_cables, np.array([p["planned_cables"] for p in plans]),
+                                 dataset.cable_length_range)  # fmt: skip
+        truth = cable_coverage(
+            train_cables, np.array([p["true_cables"] for p in plans]), dataset.cable_length_range
+        )
+        tip = np.array([p["tip_error_mm"] for p in plans], dtype=np.float64)
+        record = {
+            "plans": len(plans),
+            "plans_inside_hull": int(planned.inside.sum()),
+            "truths_inside_hull": int(truth.inside.sum()),
+            "tip_truth_inside": median_worst(tip[truth.inside]),
+            "tip_truth_outside": median_worst(tip[~truth.inside]),
+        }
+        out.setdefault("planning", {})[path.name] = record
+        n_plans, n_truths = record["plans_inside_hull"], record["truths_inside_hull"]
+        split = f"{_cell(record['tip_truth_inside'])}, outside {_cell(record['tip_truth_outside'])}"
+        print(f"{path.name}: {n_plans} of {len(plans)} plans and {n_truths} of their truths inside the "
+              f"hull; plan tip error median / worst (mm) where the truth is inside {split}")  # fmt: skip
     if args.json is not None:
         write_json(args.json, out)
 
