@@ -24,6 +24,7 @@ from scipy.stats import spearmanr
 
 from softnerf.data import load_dataset
 from softnerf.eval import cable_coverage
+from softnerf.eval.report import machine_info
 from softnerf.utils import write_json
 
 
@@ -53,6 +54,7 @@ def main() -> None:
     cov = cable_coverage(train_cables, np.stack([test[i] for i in ids]), dataset.cable_length_range)
     out = {
         "benchmark": "cable_coverage",
+        "machine": machine_info(),
         "data": str(args.data),
         "train_settings": len(train),
         "settings": {
