@@ -744,3 +744,5 @@ def test_cable_coverage_on_a_square_and_a_triangle():
     assert cov.nearest[1] == pytest.approx(math.sqrt(0.25**2 * 2 + 0.1**2))
     with pytest.raises(ValueError, match="3 cables in training, 2 in the queries"):
         cable_coverage(triangle, corners, rng3)
+    with pytest.raises(ValueError, match="no training settings"):
+        cable_coverage(np.zeros((0, 3)), queries, rng3)

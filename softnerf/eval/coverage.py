@@ -48,7 +48,7 @@ def cable_coverage(train: np.ndarray, queries: np.ndarray, cable_length_range: n
         ValueError: no training settings, or the cable counts differ.
     """
     train, queries = np.atleast_2d(train), np.atleast_2d(queries)
-    if len(train) == 0:
+    if train.size == 0:
         raise ValueError("cable_coverage: no training settings")
     if train.shape[1] != queries.shape[1]:
         raise ValueError(
