@@ -12,7 +12,7 @@ import torch
 from softnerf.config import FieldConfig, tiny
 from softnerf.data.cameras import camera_rig
 from softnerf.model import SelfModel
-from softnerf.model.backbone import BackboneWarp, estimate_backbone
+from softnerf.model.backbone import MAX_STRETCH, BackboneWarp, estimate_backbone
 from softnerf.model.fields import _mlp
 
 BOX = np.array([[-0.05, -0.2, -0.2], [0.25, 0.2, 0.2]])
@@ -30,8 +30,9 @@ def _set_arcs(warp, curvatures, log_stretch=None):
     """Make every setting's arcs bend by `curvatures` (S, 2) radians per rest length (the last bias)."""
     bias = torch.zeros(warp.segments, 3)
     bias[:, :2] = torch.as_tensor(curvatures, dtype=torch.float32)
-    if log_stretch is not None:
-        bias[:, 2] = torch.as_tensor(log_stretch, dtype=torch.float32)
+    if log_stretch is not None:  # the raw output whose bounded log-stretch is `log_stretch`
+        limit = math.log(MAX_STRETCH)
+        bias[:, 2] = limit * torch.atanh(torch.as_tensor(log_stretch, dtype=torch.float32) / limit)
     with torch.no_grad():
         warp.mlp[-1].bias.copy_(bias.reshape(-1))
 
@@ -105,6 +106,27 @@ def test_the_chain_composes_its_arcs_and_stretch_moves_the_rest_arclength():
     rows = warp.kinematics(torch.zeros(1, 2))
     tip = _to_world(warp, torch.tensor([[0.05, 0.0, 2.5]]))
     assert torch.allclose(_in_base_frame(warp, warp(tip, rows)), torch.tensor([[0.05, 0.0, 2.0]]), atol=2e-6)
+
+
+def test_an_arcs_stretch_is_bounded_and_a_huge_output_keeps_the_chain_finite():
+    """The stretch is exp(L tanh(raw / L)), L = log(MAX_STRETCH): within (1 / MAX_STRETCH, MAX_STRETCH)
+    of the rest length for any output (an unbounded exp overflowed the chain after a drifting arc), and
+    exp(raw) to first order near zero."""
+    warp = _warp(segments=3, length=1.5)
+    rest = warp.rest_lengths()
+    for raw, curvature in ((60.0, 5.0), (-60.0, 5.0), (1e-3, 0.0)):
+        with torch.no_grad():
+            bias = torch.zeros(3, 3)
+            bias[:, :2], bias[:, 2] = curvature, raw
+            warp.mlp[-1].bias.copy_(bias.reshape(-1))
+        rows = warp.kinematics(torch.zeros(1, 2)).view(3, 15)
+        assert torch.isfinite(rows).all()
+        ratio = rows[:, 14] / rest
+        assert (ratio < MAX_STRETCH * (1 + 1e-6)).all() and (ratio > (1 - 1e-6) / MAX_STRETCH).all()
+        if abs(raw) < 1:
+            assert torch.allclose(ratio, torch.full((3,), math.exp(raw)), rtol=1e-6)
+        x = torch.randn(50, 3)
+        assert torch.isfinite(warp(x, rows.view(1, -1))).all()
 
 
 def test_the_warp_has_finite_first_and_second_derivatives_straight_and_bent():

@@ -404,6 +404,28 @@ def test_plateau_schedule_cuts_the_rate_as_pytorchs_reduce_on_plateau():
     assert PlateauSchedule(0.1, 3).update(0, 1.0) is False
 
 
+def test_a_render_that_is_not_finite_stops_the_step_with_a_named_error(tiny_data, tmp_path):
+    """A non-finite render (an overflowed field) is a one-line error naming the iteration and the
+    checkpoint that predates it, before any loss or optimiser step sees it."""
+    dataset = load_dataset(tiny_data)
+    trainer = Trainer(_cfg(iters=4), dataset, out=tmp_path / "run", device="cpu", progress=False)
+    render = trainer.net.render_rays
+
+    def broken(*args, **kwargs):
+        out = render(*args, **kwargs)
+        out.mask = out.mask.clone()
+        out.mask[0] = float("nan")
+        return out
+
+    before = [p.detach().clone() for p in trainer.net.parameters()]
+    trainer.net.render_rays = broken
+    with pytest.raises(
+        FloatingPointError, match=r"iteration 0: the rendered masks are not finite .*last\.pt"
+    ):
+        trainer.step()
+    assert all(torch.equal(p, q) for p, q in zip(before, trainer.net.parameters()))
+
+
 def test_early_stop_follows_the_released_rule():
     """EarlyStop against the released trainer's loop, written out: a validation PSNR above the best so far
     resets the count, any other adds one, and the run ends once the count exceeds the patience. A lower

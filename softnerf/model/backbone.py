@@ -3,10 +3,10 @@ canonical trunk before the grid sees it (`field.backbone`).
 
 The centre line is a chain of S constant-curvature arcs, the piecewise-constant-curvature model of
 continuum robots (Webster & Jones, IJRR 2010). An MLP maps the normalised cable lengths to each arc's
-curvature vector (kappa_u, kappa_v) in its own normal plane and to its stretch. Arcs carry their
-frame without twist, so arc k's frame at arclength s is R_k exp(s [omega_k]x), omega_k = (-kappa_v,
-kappa_u, 0), and its point is R_k (kappa s^2 B(theta), s A(theta)) with theta = |kappa| s,
-A = sin(theta) / theta, B = (1 - cos(theta)) / theta^2 (Rodrigues).
+curvature vector (kappa_u, kappa_v) in its own normal plane and to its stretch (at most 2x either way,
+`MAX_STRETCH`). Arcs carry their frame without twist, so arc k's frame at arclength s is
+R_k exp(s [omega_k]x), omega_k = (-kappa_v, kappa_u, 0), and its point is R_k (kappa s^2 B(theta),
+s A(theta)) with theta = |kappa| s, A = sin(theta) / theta, B = (1 - cos(theta)) / theta^2 (Rodrigues).
 
 A point x is unbent by its nearest arc. In the arc's start frame, y = R_k^T (x - P_k), the nearest
 point of the arc's circle lies at s* = atan2(|kappa| y_3, 1 - kappa . y) / |kappa|, clipped to
@@ -34,6 +34,16 @@ from torch import nn
 from softnerf.data.cameras import Camera
 
 _SMALL = 1e-4  # below this theta^2 (or t^2), the series
+# an arc stretches or shrinks by at most this factor: log-stretch = L tanh(raw / L), L = log(MAX_STRETCH).
+# Unbounded, an arc the masks hardly constrain (past the tip) can drift until the chain overflows.
+MAX_STRETCH = 2.0
+
+
+def bounded_log_stretch(raw: torch.Tensor) -> torch.Tensor:
+    """The MLP's raw stretch output -> log-stretch in (-log MAX_STRETCH, log MAX_STRETCH); the identity
+    to first order near zero, where training starts."""
+    limit = math.log(MAX_STRETCH)
+    return limit * torch.tanh(raw / limit)
 
 
 def _sinc(theta2: torch.Tensor) -> torch.Tensor:
@@ -142,7 +152,7 @@ class BackboneWarp(nn.Module):
         out = self.mlp(cables_normalized).view(B, self.segments, 3)
         rest = self.rest_lengths()
         kappa = out[..., :2] / rest.sum()
-        lengths = rest * torch.exp(out[..., 2])
+        lengths = rest * torch.exp(bounded_log_stretch(out[..., 2]))
         p, r = self.base_pose()
         point, rot = p.expand(B, 3), r.expand(B, 3, 3)
         rows = []

@@ -410,6 +410,12 @@ class Trainer:
         f_k = self.net.kinematic_features(batch["cables"])  # F_k(A), one per ray
         options = RayOptions(min(1.0, it / max(1, t.cos_anneal_iters)), t.eikonal, t.fd_eps)
         out = self.net.render_rays(batch["rays_o"], batch["rays_d"], f_k, training=True, options=options)
+        if not bool(torch.isfinite(out.mask).all()):
+            where = f"; {self.out / 'checkpoints' / 'last.pt'} is from before it" if self.out else ""
+            raise FloatingPointError(
+                f"{self.net.name}: iteration {it}: the rendered masks are not finite (the field or its warp "
+                f"overflowed){where}"
+            )
         terms = self.net.losses(out, batch, t)
         loss = sum(weight * value for weight, value in terms.values())  # Eq. 9 for SoftNeRF
         self.optimizer.zero_grad(set_to_none=True)
