@@ -50,7 +50,7 @@ ROW_NOTES = {
     "trbst_faithful": "TRBST as its released code (H-Y-H-Y-H/SelfSimRobot) does it: its layers, inputs, "
     "raw value and relu density, MSE, sampling, Adam at 5e-4 with a centre crop for 200 steps, a dead "
     "field re-drawn at initialisation and restarted during training, its rate cut tenfold on a plateau of "
-    "the validation loss (validated on training images), the run ended after more than 100 validations "
+    "the validation loss (validated on training images), an early stop after more than 100 validations "
     "without a new best; its level from the training masks. Not reproduced "
     "(`TRBSTConfig.faithful`): whole-image batches{rays}{patience}.",
     "trbst": "TRBST runs here with two changes of ours, without which it learned nothing at this budget: "
