@@ -12,7 +12,7 @@ import torch
 from softnerf.config import FieldConfig, tiny
 from softnerf.data.cameras import camera_rig
 from softnerf.model import SelfModel
-from softnerf.model.backbone import MAX_STRETCH, BackboneWarp, estimate_backbone
+from softnerf.model.backbone import MAX_STRETCH, BackboneWarp, bounded_log_stretch, estimate_backbone
 from softnerf.model.fields import _mlp
 
 BOX = np.array([[-0.05, -0.2, -0.2], [0.25, 0.2, 0.2]])
@@ -30,9 +30,8 @@ def _set_arcs(warp, curvatures, log_stretch=None):
     """Make every setting's arcs bend by `curvatures` (S, 2) radians per rest length (the last bias)."""
     bias = torch.zeros(warp.segments, 3)
     bias[:, :2] = torch.as_tensor(curvatures, dtype=torch.float32)
-    if log_stretch is not None:  # the raw output whose bounded log-stretch is `log_stretch`
-        limit = math.log(MAX_STRETCH)
-        bias[:, 2] = limit * torch.atanh(torch.as_tensor(log_stretch, dtype=torch.float32) / limit)
+    if log_stretch is not None:  # within FREE_LOG_STRETCH the raw output is the log-stretch
+        bias[:, 2] = torch.as_tensor(log_stretch, dtype=torch.float32)
     with torch.no_grad():
         warp.mlp[-1].bias.copy_(bias.reshape(-1))
 
@@ -109,24 +108,28 @@ def test_the_chain_composes_its_arcs_and_stretch_moves_the_rest_arclength():
 
 
 def test_an_arcs_stretch_is_bounded_and_a_huge_output_keeps_the_chain_finite():
-    """The stretch is exp(L tanh(raw / L)), L = log(MAX_STRETCH): within (1 / MAX_STRETCH, MAX_STRETCH)
-    of the rest length for any output (an unbounded exp overflowed the chain after a drifting arc), and
-    exp(raw) to first order near zero."""
+    """The log-stretch is the MLP's output up to FREE_LOG_STRETCH and saturates below log(MAX_STRETCH)
+    beyond, continuous with its slope at the joint: a huge output (an unbounded exp overflowed the
+    chain after a drifting arc) keeps the chain finite and every arc within the bound."""
+    raw = torch.tensor([-60.0, -1.0 - 1e-4, -1.0, -0.3, 0.0, 0.3, 1.0, 1.0 + 1e-4, 60.0], requires_grad=True)
+    out = bounded_log_stretch(raw)
+    (slope,) = torch.autograd.grad(out.sum(), raw)
+    assert torch.equal(out[2:7], raw[2:7]) and torch.allclose(slope[1:8], torch.ones(7), atol=1e-3)
+    assert float(out[-1]) == pytest.approx(math.log(MAX_STRETCH), rel=1e-4) and float(out[0]) == -float(
+        out[-1]
+    )
     warp = _warp(segments=3, length=1.5)
     rest = warp.rest_lengths()
-    for raw, curvature in ((60.0, 5.0), (-60.0, 5.0), (1e-3, 0.0)):
+    for stretch in (60.0, -60.0):
         with torch.no_grad():
             bias = torch.zeros(3, 3)
-            bias[:, :2], bias[:, 2] = curvature, raw
+            bias[:, :2], bias[:, 2] = 5.0, stretch
             warp.mlp[-1].bias.copy_(bias.reshape(-1))
         rows = warp.kinematics(torch.zeros(1, 2)).view(3, 15)
-        assert torch.isfinite(rows).all()
         ratio = rows[:, 14] / rest
-        assert (ratio < MAX_STRETCH * (1 + 1e-6)).all() and (ratio > (1 - 1e-6) / MAX_STRETCH).all()
-        if abs(raw) < 1:
-            assert torch.allclose(ratio, torch.full((3,), math.exp(raw)), rtol=1e-6)
-        x = torch.randn(50, 3)
-        assert torch.isfinite(warp(x, rows.view(1, -1))).all()
+        assert torch.isfinite(rows).all()
+        assert (ratio < MAX_STRETCH * (1 + 1e-5)).all() and (ratio > (1 - 1e-5) / MAX_STRETCH).all()
+        assert torch.isfinite(warp(torch.randn(50, 3), rows.view(1, -1))).all()
 
 
 def test_the_warp_has_finite_first_and_second_derivatives_straight_and_bent():

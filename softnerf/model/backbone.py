@@ -3,8 +3,8 @@ canonical trunk before the grid sees it (`field.backbone`).
 
 The centre line is a chain of S constant-curvature arcs, the piecewise-constant-curvature model of
 continuum robots (Webster & Jones, IJRR 2010). An MLP maps the normalised cable lengths to each arc's
-curvature vector (kappa_u, kappa_v) in its own normal plane and to its stretch (at most 2x either way,
-`MAX_STRETCH`). Arcs carry their frame without twist, so arc k's frame at arclength s is
+curvature vector (kappa_u, kappa_v) in its own normal plane and to its stretch (bounded,
+`bounded_log_stretch`). Arcs carry their frame without twist, so arc k's frame at arclength s is
 R_k exp(s [omega_k]x), omega_k = (-kappa_v, kappa_u, 0), and its point is R_k (kappa s^2 B(theta),
 s A(theta)) with theta = |kappa| s, A = sin(theta) / theta, B = (1 - cos(theta)) / theta^2 (Rodrigues).
 
@@ -34,16 +34,20 @@ from torch import nn
 from softnerf.data.cameras import Camera
 
 _SMALL = 1e-4  # below this theta^2 (or t^2), the series
-# an arc stretches or shrinks by at most this factor: log-stretch = L tanh(raw / L), L = log(MAX_STRETCH).
-# Unbounded, an arc the masks hardly constrain (past the tip) can drift until the chain overflows.
-MAX_STRETCH = 2.0
+# An arc stretches or shrinks by at most MAX_STRETCH: unbounded, an arc the masks hardly constrain (past
+# the tip) can drift until the chain overflows. The log-stretch is the MLP's output itself up to
+# FREE_LOG_STRETCH (the stretches a fit uses, with the rest lengths learned too, stay within it) and
+# saturates smoothly beyond.
+MAX_STRETCH = 100.0
+FREE_LOG_STRETCH = 1.0
 
 
 def bounded_log_stretch(raw: torch.Tensor) -> torch.Tensor:
-    """The MLP's raw stretch output -> log-stretch in (-log MAX_STRETCH, log MAX_STRETCH); the identity
-    to first order near zero, where training starts."""
-    limit = math.log(MAX_STRETCH)
-    return limit * torch.tanh(raw / limit)
+    """The MLP's raw stretch output -> log-stretch in (-log MAX_STRETCH, log MAX_STRETCH): raw itself
+    where |raw| <= FREE_LOG_STRETCH, then a tanh with the same slope at the joint (C1)."""
+    free, room = FREE_LOG_STRETCH, math.log(MAX_STRETCH) - FREE_LOG_STRETCH
+    past = (raw.abs() - free).clamp_min(0.0)
+    return torch.where(raw.abs() <= free, raw, raw.sign() * (free + room * torch.tanh(past / room)))
 
 
 def _sinc(theta2: torch.Tensor) -> torch.Tensor:
