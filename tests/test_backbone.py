@@ -115,8 +115,9 @@ def test_an_arcs_stretch_is_bounded_and_a_huge_output_keeps_the_chain_finite():
     out = bounded_log_stretch(raw)
     (slope,) = torch.autograd.grad(out.sum(), raw)
     assert torch.equal(out[2:7], raw[2:7]) and torch.allclose(slope[1:8], torch.ones(7), atol=1e-3)
-    assert float(out[-1]) == pytest.approx(math.log(MAX_STRETCH), rel=1e-4) and float(out[0]) == -float(
-        out[-1]
+    ends = out.detach()[[0, -1]]
+    assert float(ends[1]) == pytest.approx(math.log(MAX_STRETCH), rel=1e-4) and float(ends[0]) == -float(
+        ends[1]
     )
     warp = _warp(segments=3, length=1.5)
     rest = warp.rest_lengths()
