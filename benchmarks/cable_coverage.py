@@ -5,7 +5,7 @@
         [--json FILE]
 
 For each held-out setting of DATA: the distance to the nearest training setting and whether it lies in
-the training settings' convex hull, in the normalised cable space (`softnerf.eval.coverage`). For each
+the training settings' convex hull, in the normalised cable space (`softnerf.tasks.coverage`). For each
 row of each JSON written by benchmarks/precision.py on DATA: the tip error's median and worst inside
 and outside the hull, and its Spearman rank correlation with the nearest-setting distance. For each
 JSON of benchmarks/planning.py: how many plans and how many of their true cable lengths lie inside the
@@ -23,8 +23,8 @@ import numpy as np
 from scipy.stats import spearmanr
 
 from softnerf.data import load_dataset
-from softnerf.eval import cable_coverage
 from softnerf.eval.report import machine_info
+from softnerf.tasks import cable_coverage
 from softnerf.utils import write_json
 
 

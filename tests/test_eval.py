@@ -729,7 +729,7 @@ def test_cable_coverage_on_a_square_and_a_triangle():
     """Nearest training setting and convex-hull membership in the normalised cable space, against
     closed forms: the corners of a square hold its centre at sqrt(2) from each corner; a point past an
     edge, or off a triangle's plane, is outside."""
-    from softnerf.eval import cable_coverage
+    from softnerf.tasks import cable_coverage
 
     rng = np.array([[0.1, 0.2], [0.1, 0.2]])  # metres; normalised: 0.1 -> -1, 0.2 -> 1
     corners = np.array([[0.1, 0.1], [0.1, 0.2], [0.2, 0.1], [0.2, 0.2]])

@@ -458,10 +458,11 @@ class Trainer:
         truth = torch.stack([self.data.mask[i, grid[:, 1], grid[:, 0]] for i, grid in grids.items()]).float()
         return float(((rendered - truth) ** 2).mean())
 
-    def maybe_validate(self) -> bool:
-        """Validate every `validate_every` iterations when a rule reads the loss; True: stop the run."""
+    def maybe_validate(self) -> None:
+        """Validate every `validate_every` iterations when a rule reads the loss (`stopped` says whether
+        the early stop has ended the run)."""
         if (self.plateau is None and self.early_stop is None) or self.iteration % self.tcfg.validate_every:
-            return False
+            return
         loss = self.validation_loss()
         self.validations.append((self.iteration, loss))
         if self.plateau is not None and self.plateau.update(self.iteration, loss):
@@ -470,8 +471,6 @@ class Trainer:
         if self.early_stop is not None and self.early_stop.update(self.iteration, loss):
             log.info("%s: no new best validation loss in %d validations; stopped at iteration %d",
                      self.net.name, self.early_stop.bad, self.iteration)  # fmt: skip
-            return True
-        return False
 
     def stopped(self) -> bool:
         """Whether `early_stop_patience` has ended the run."""
@@ -588,11 +587,11 @@ class Trainer:
             self.maybe_refresh_error_maps()
             stats = self.step()
             fault_point("train.step")
-            stop = self.maybe_validate()
+            self.maybe_validate()
             self.elapsed += time.perf_counter() - t0
             acc.append(stats)
             bar.update(1)
-            if self.iteration % t.log_every == 0 or self.iteration == total or stop:
+            if self.iteration % t.log_every == 0 or self.iteration == total or self.stopped():
                 row = self.last_log_row = self._log_row(acc)
                 acc = []
                 bar.set_postfix(

@@ -1,8 +1,8 @@
 """Where cable settings lie against the settings a model was trained on.
 
 A self-model interpolates between its training settings and extrapolates beyond them. Two measures say
-which a query is, in the normalised cable space (each cable's length range mapped to [-1, 1], so that
-cables weigh alike):
+which a query is, in the normalised cable space (each cable's length range mapped to [-1, 1], as the
+model's encoders see it, so that cables weigh alike):
 - the distance to the nearest training setting;
 - whether the query lies in the convex hull of the training settings: a convex combination of them
   with non-negative weights summing to one exists (a linear feasibility problem).
@@ -17,12 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linprog
 
-
-def normalise_cables(cables: np.ndarray, cable_length_range: np.ndarray) -> np.ndarray:
-    """(..., C) cable lengths -> the same in [-1, 1] over each cable's range (C, 2)."""
-    rng = np.asarray(cable_length_range, dtype=np.float64)
-    lo, hi = rng[:, 0], rng[:, 1]
-    return 2.0 * (np.asarray(cables, dtype=np.float64) - lo) / (hi - lo) - 1.0
+from softnerf.tasks.cables import to_unit
 
 
 def in_convex_hull(points: np.ndarray, query: np.ndarray) -> bool:
@@ -54,8 +49,8 @@ def cable_coverage(train: np.ndarray, queries: np.ndarray, cable_length_range: n
         raise ValueError(
             f"cable_coverage: {train.shape[1]} cables in training, {queries.shape[1]} in the queries"
         )
-    t = normalise_cables(train, cable_length_range)
-    q = normalise_cables(queries, cable_length_range)
+    t = 2.0 * to_unit(train, cable_length_range) - 1.0
+    q = 2.0 * to_unit(queries, cable_length_range) - 1.0
     nearest = np.linalg.norm(q[:, None, :] - t[None, :, :], axis=-1).min(axis=1)
     inside = np.array([in_convex_hull(t, p) for p in q], dtype=bool)
     return Coverage(nearest=nearest, inside=inside)
