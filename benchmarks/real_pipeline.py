@@ -16,6 +16,8 @@ Stages (each timed):
      `softnerf eval`'s metrics; twice for the imported models: with that similarity's fitted scale, and
      with the import's metric scale (`--scale`) kept, only position and orientation aligned.
 
+`--seed` seeds the capture (cable settings, paths, blur, texture) and every training (train.seed).
+
 `--reuse` keeps what a killed run finished: a complete capture and import in --work are used as they are,
 a training with a checkpoint resumes (`softnerf train --resume`), one with a model is loaded, and a
 held-out evaluation already written (RUN/heldout_xN.npz) is read back; work/settings.json must show the
@@ -94,8 +96,9 @@ def true_dataset(imported: Path, capture: Path, out: Path) -> Path:
 
 
 def train(
-    data: Path, out: Path, method: str, preset: str, iters: int | None, threads: int, reuse: bool
-) -> Any:
+    data: Path, out: Path, method: str, preset: str, iters: int | None, threads: int, reuse: bool,
+    seed: int = 0,
+) -> Any:  # fmt: skip
     from softnerf import SelfModel
     from softnerf.config import preset as make_preset
     from softnerf.train.trainer import train_run
@@ -105,6 +108,7 @@ def train(
     if iters is not None:
         cfg.train.iters = iters
     cfg.train.threads = threads
+    cfg.train.seed = seed
     if method == "trbst":
         # No training meshes on this path (a real robot has none) to calibrate TRBST's level on, which
         # would leave it at the fixed 0.5: the level comes from its own training signal, the masks.
@@ -349,7 +353,9 @@ def main() -> None:
     )
     ap.add_argument("--first-octave", type=int, default=-1, help="SIFT first octave (0 = faster)")
     ap.add_argument("--threads", type=int, default=1, help="CPU threads for SfM and training")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--seed", type=int, default=0, help="the capture's seed (path, actuations, noise) and train.seed"
+    )
     ap.add_argument("--reuse", action="store_true", help="keep a finished capture/import, resume trainings")
     ap.add_argument("--work", type=Path, default=Path("runs/real_pipeline"))
     ap.add_argument("--out", type=Path, default=Path("benchmarks/real_pipeline.json"))
@@ -462,7 +468,9 @@ def main() -> None:
         else:
             data, kind = imported, method
         with _timed(f"train {method}", times):
-            model = train(data, work / f"run_{method}", kind, args.preset, args.iters, args.threads, reuse)
+            model = train(
+                data, work / f"run_{method}", kind, args.preset, args.iters, args.threads, reuse, args.seed
+            )
         cache = work / f"run_{method}" / f"heldout_x{args.eval_scale}.npz"
         if reuse and cache.exists():
             metrics, pics = load_heldout(cache)
