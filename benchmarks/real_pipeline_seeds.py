@@ -124,10 +124,7 @@ def summarize(docs: dict[Path, dict[str, Any]]) -> dict[str, Any]:
                     _value(d["truth_3d"]["results"]["softnerf_true"]["truth"][group]["mean"], key)
                     for d in runs
                 ]
-                diffs[key] = {
-                    "values": [x - y for x, y in zip(a, b)],
-                    **seed_stats([x - y for x, y in zip(a, b)]).to_dict(),
-                }
+                diffs[key] = _stats([x - y for x, y in zip(a, b)])
             paired[group] = diffs
         out["imported_minus_true"] = paired
     return out
