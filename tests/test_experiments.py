@@ -627,6 +627,31 @@ def test_two_seeds_curves_have_a_band_over_the_seeds_and_resume_keeps_the_layout
         assert again["methods"][method]["table"] == results["methods"][method]["table"]
 
 
+def test_seeds_run_in_separate_folders_are_gathered_by_resume(two_seeds, tiny_data, tmp_path):
+    # The documented way to train seeds in parallel: seed k alone (`--seed k`, its own OUT_k), its
+    # run moved to OUT/runs/<row>/seed<k>, then `--seeds N --resume` trains nothing and reports all.
+    out, results = two_seeds
+    alone = tmp_path / "seed1"
+    first = reproduce(tiny_data, alone, budget=SEEDS_BUDGET, methods=SEEDS_ROWS, seed=1, progress=False)
+    gathered = tmp_path / "gathered"
+    for method in SEEDS_ROWS:
+        shutil.copytree(out / "runs" / method / "seed0", gathered / "runs" / method / "seed0")
+        shutil.copytree(alone / "runs" / method, gathered / "runs" / method / "seed1")
+    again = reproduce(tiny_data, gathered, budget=SEEDS_BUDGET, methods=SEEDS_ROWS, seeds=2, progress=False,
+                      resume=True)  # fmt: skip
+    assert again["resumed"]
+    for method in SEEDS_ROWS:  # nothing trained again; seed 1 alone is the two-seed run's seed 1
+        runs = again["methods"][method]["runs"]
+        assert runs["0"]["started"] == results["methods"][method]["runs"]["0"]["started"]
+        assert runs["1"]["started"] == first["methods"][method]["runs"]["1"]["started"]
+        for key in ("metrics", "table"):
+            assert runs["1"][key] == results["methods"][method]["runs"]["1"][key]
+        untimed = lambda curve: [{k: v for k, v in p.items() if "seconds" not in k} for p in curve]  # noqa: E731
+        assert untimed(runs["1"]["curve"]) == untimed(results["methods"][method]["runs"]["1"]["curve"])
+        assert again["methods"][method]["table"] == results["methods"][method]["table"]
+    assert again["significance"] == results["significance"]
+
+
 def test_a_one_seed_folder_of_the_first_format_is_reported_as_one_seed(reproduction, tmp_path):
     out, results = reproduction
     copy = Path(shutil.copytree(out, tmp_path / "v1"))

@@ -29,6 +29,11 @@ Output folder::
                                   + eval_test/metrics.json; the layout of softnerf-reproduce/1
     OUT/runs/<row>/seed<k>/       with `seeds` >= 2: the same, one folder per seed k
 
+Seeds in parallel (one process or machine per seed): run seed k alone (`--seed k --out OUT_k`), move
+OUT_k/runs/<row> to OUT/runs/<row>/seed<k>, then `--seeds N --resume` into OUT with the same options: it
+checks each run's config and dataset, trains nothing, and writes the report over all seeds. A seed's
+run is the same alone as within `--seeds N` (`train.seed` is its only seed).
+
 results.json: {"format", "command", "machine" (with "code": the commit and whether the tree had
 uncommitted changes), "dataset", "budget" (with "seeds": the list), "methods": {row: {"method", "label",
 "seeds": [k, ..], "runs": {"k": the run's record (reproduce.json, + "seed", "run", "metrics_file",
