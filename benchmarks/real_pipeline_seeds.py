@@ -4,7 +4,9 @@ Each run is one `--seed`: a new capture (cable settings, hand-held paths, blur, 
 import and new trainings, so the spread covers the whole path, held-out shape included. The runs must
 agree on every other setting. Prints the 3D table (per method, alignment and group of actuations: mean
 ± std over the seeds, the per-seed values below it), the import's checks per seed, and the paired
-difference imported − true cameras on the same capture. Writes JSON to --out.
+difference imported − true cameras on the same capture, and where each held-out actuation lies against the
+training ones (nearest setting, inside their hull; `softnerf.tasks.cable_coverage`, read from the run's
+work folder). Writes JSON to --out.
 
     python benchmarks/real_pipeline_seeds.py data_path_3d_21_seed0.json data_path_3d_21_seed1.json \
         data_path_3d_21_seed2.json --out docs/results/real_pipeline/data_path_3d_21_seeds.json
@@ -17,6 +19,8 @@ import json
 import math
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from softnerf.experiments.table2_report import format_stats, seed_stats
 from softnerf.utils import json_ready, write_json
@@ -76,6 +80,27 @@ def _dig(doc: dict[str, Any], dotted: str) -> Any:
     return doc if not isinstance(doc, dict) else None
 
 
+def _coverage(doc: dict[str, Any]) -> dict[str, Any] | None:
+    """Where the held-out actuations lie against the training ones (`softnerf.tasks.cable_coverage`),
+    read from the run's imported dataset; None when its work folder is gone."""
+    from softnerf.data import load_dataset
+    from softnerf.tasks import cable_coverage
+
+    data = Path(doc["settings"]["work"]) / "imported"
+    if not (data / "transforms.json").is_file():
+        return None
+    ds = load_dataset(data)
+    train, test = ds.configs("train"), ds.configs("test")
+    ids = sorted(test)
+    cov = cable_coverage(
+        np.stack([train[i] for i in sorted(train)]), np.stack([test[i] for i in ids]), ds.cable_length_range
+    )
+    return {
+        ds.config_info(i)["name"]: {"nearest": float(d), "inside_hull": bool(h)}
+        for i, d, h in zip(ids, cov.nearest, cov.inside)
+    }
+
+
 def _stats(values: list[float]) -> dict[str, Any]:
     return {"values": values, **seed_stats(values).to_dict()}
 
@@ -89,6 +114,7 @@ def summarize(docs: dict[Path, dict[str, Any]]) -> dict[str, Any]:
     runs = list(docs.values())
     out: dict[str, Any] = {"seeds": seeds, "files": [str(p) for p in docs], "settings": runs[0]["settings"]}
     out["held_out_configs"] = {str(s): d["truth_3d"]["configs"]["held_out"] for s, d in zip(seeds, runs)}
+    out["held_out_coverage"] = {str(s): _coverage(d) for s, d in zip(seeds, runs)}
     out["import"] = {}
     for s, d in zip(seeds, runs):
         imp = dict(d["import"])
@@ -133,6 +159,12 @@ def summarize(docs: dict[Path, dict[str, Any]]) -> dict[str, Any]:
 def print_summary(summary: dict[str, Any]) -> None:
     seeds = summary["seeds"]
     print(f"seeds {seeds}; held-out actuations per seed: {summary['held_out_configs']}")
+    for s, cov in summary["held_out_coverage"].items():
+        side = lambda c: "inside" if c["inside_hull"] else "outside"  # noqa: E731
+        where = "work folder gone" if cov is None else ", ".join(
+            f"{name} {side(c)} the training hull, nearest {c['nearest']:.2f}" for name, c in cov.items()
+        )  # fmt: skip
+        print(f"  seed {s}: {where}")
     print("\nimport, per seed:")
     for s, row in summary["import"].items():
         print(
