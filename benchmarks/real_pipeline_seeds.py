@@ -2,14 +2,16 @@
 
 Each run is one `--seed`: a new capture (cable settings, hand-held paths, blur, texture), a new COLMAP
 import and new trainings, so the spread covers the whole path, held-out shape included. The runs must
-agree on every other setting. Prints the 3D table (per method, alignment and group of actuations: mean
-± std over the seeds, the per-seed values below it), the import's checks per seed, and the paired
-difference imported − true cameras on the same capture, and where each held-out actuation lies against the
-training ones (nearest setting, inside their hull; `softnerf.tasks.cable_coverage`, read from the run's
-work folder). Writes JSON to --out.
+agree on every other setting. Prints and writes to --out (JSON):
+- the 3D table per method, alignment and group of actuations: mean ± std over the seeds, and the
+  per-seed values;
+- the import's checks per seed;
+- the paired difference imported − true cameras on the same capture, with a paired t-test's p;
+- where each held-out actuation lies against the training ones (nearest setting, inside their hull;
+  `softnerf.tasks.cable_coverage`, read from the run's work folder).
 
     python benchmarks/real_pipeline_seeds.py data_path_3d_21_seed0.json data_path_3d_21_seed1.json \
-        data_path_3d_21_seed2.json --out docs/results/real_pipeline/data_path_3d_21_seeds.json
+        data_path_3d_21_seed2.json --out data_path_3d_21_seeds3.json
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy import stats
 
 from softnerf.experiments.table2_report import format_stats, seed_stats
 from softnerf.utils import json_ready, write_json
@@ -101,6 +104,14 @@ def _coverage(doc: dict[str, Any]) -> dict[str, Any] | None:
     }
 
 
+def _paired_p(a: list[float], b: list[float]) -> float | None:
+    """Two-sided p of the paired t-test of a against b (None below 2 pairs, with an inf or no spread)."""
+    diff = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+    if diff.size < 2 or not np.isfinite(diff).all() or diff.std() == 0:
+        return None
+    return float(stats.ttest_1samp(diff, 0.0).pvalue)
+
+
 def _stats(values: list[float]) -> dict[str, Any]:
     return {"values": values, **seed_stats(values).to_dict()}
 
@@ -150,7 +161,7 @@ def summarize(docs: dict[Path, dict[str, Any]]) -> dict[str, Any]:
                     _value(d["truth_3d"]["results"]["softnerf_true"]["truth"][group]["mean"], key)
                     for d in runs
                 ]
-                diffs[key] = _stats([x - y for x, y in zip(a, b)])
+                diffs[key] = _stats([x - y for x, y in zip(a, b)]) | {"p": _paired_p(a, b)}
             paired[group] = diffs
         out["imported_minus_true"] = paired
     return out
@@ -184,6 +195,8 @@ def print_summary(summary: dict[str, Any]) -> None:
         print("\nimported − true cameras (same capture and seed), mean ± std:")
         for group, row in summary["imported_minus_true"].items():
             print(f"{group:<36}" + "".join(f" {_cell(row, k, d):>16}" for k, _, d in METRICS))
+            ps = ["-" if row[k]["p"] is None else f"{row[k]['p']:.3f}" for k, _, _ in METRICS]
+            print(f"{'  paired t-test p':<36}" + "".join(f" {p:>16}" for p in ps))
     print("\nFig. 8 on the held-out actuation (against the exact masks):")
     for method, row in summary["fig8_masks"].items():
         print(f"  {method:<16}" + "".join(f" {h} {_cell(row, k, d)}" for k, h, d in MASKS))
