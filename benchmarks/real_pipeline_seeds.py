@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from softnerf.eval.report import machine_info
 from softnerf.experiments.table2_report import format_stats, seed_stats
 from softnerf.utils import json_ready, write_json
 
@@ -123,7 +124,8 @@ def _cell(row: dict[str, Any], key: str, decimals: int) -> str:
 def summarize(docs: dict[Path, dict[str, Any]]) -> dict[str, Any]:
     seeds = _check_same(docs)
     runs = list(docs.values())
-    out: dict[str, Any] = {"seeds": seeds, "files": [str(p) for p in docs], "settings": runs[0]["settings"]}
+    out: dict[str, Any] = {"benchmark": "real_pipeline_seeds", "machine": machine_info(), "seeds": seeds}
+    out |= {"files": [str(p) for p in docs], "settings": runs[0]["settings"]}
     out["held_out_configs"] = {str(s): d["truth_3d"]["configs"]["held_out"] for s, d in zip(seeds, runs)}
     out["held_out_coverage"] = {str(s): _coverage(d) for s, d in zip(seeds, runs)}
     out["import"] = {}
