@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +25,7 @@ import numpy as np
 from scipy import stats
 
 from softnerf.eval.report import machine_info
-from softnerf.experiments.table2_report import format_stats, seed_stats
+from softnerf.experiments.table2_report import decode, format_stats, seed_stats
 from softnerf.utils import json_ready, write_json
 
 METRICS = (
@@ -71,11 +70,6 @@ def _check_same(docs: dict[Path, dict[str, Any]]) -> list[int]:
         if seeds.count(int(doc["settings"]["seed"])) > 1:
             raise SystemExit(f"{path}: settings.seed: {doc['settings']['seed']} appears in two runs")
     return seeds
-
-
-def _value(scores: dict[str, Any], key: str) -> float | None:
-    v = scores.get(key)
-    return math.inf if v is None else float(v)  # write_json stores inf as null
 
 
 def _dig(doc: dict[str, Any], dotted: str) -> Any:
@@ -142,7 +136,7 @@ def summarize(docs: dict[Path, dict[str, Any]]) -> dict[str, Any]:
             for group in groups:
                 per_seed = [d["truth_3d"]["results"][method][alignment][group]["mean"] for d in runs]
                 table[f"{method} / {alignment} / {group}"] = {
-                    key: _stats([_value(p, key) for p in per_seed]) for key, _, _ in METRICS
+                    key: _stats([decode(key, p.get(key)) for p in per_seed]) for key, _, _ in METRICS
                 }
     out["truth_3d"] = table
     out["fig8_masks"] = {
@@ -153,16 +147,13 @@ def summarize(docs: dict[Path, dict[str, Any]]) -> dict[str, Any]:
     if "softnerf" in runs[0]["truth_3d"]["results"] and "softnerf_true" in runs[0]["truth_3d"]["results"]:
         paired: dict[str, Any] = {}
         for group in runs[0]["truth_3d"]["results"]["softnerf"]["similarity"]:
+            imported, true = (
+                table[f"softnerf / similarity / {group}"],
+                table[f"softnerf_true / truth / {group}"],
+            )
             diffs = {}
             for key, _, _ in METRICS:
-                a = [
-                    _value(d["truth_3d"]["results"]["softnerf"]["similarity"][group]["mean"], key)
-                    for d in runs
-                ]
-                b = [
-                    _value(d["truth_3d"]["results"]["softnerf_true"]["truth"][group]["mean"], key)
-                    for d in runs
-                ]
+                a, b = imported[key]["values"], true[key]["values"]
                 diffs[key] = _stats([x - y for x, y in zip(a, b)]) | {"p": _paired_p(a, b)}
             paired[group] = diffs
         out["imported_minus_true"] = paired
