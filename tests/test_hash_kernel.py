@@ -4,6 +4,14 @@ the fallback when it cannot be built, and a short training run with either path.
 
 import dataclasses
 import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import filelock
 
 import pytest
 import torch
@@ -266,3 +274,68 @@ def test_twenty_tiny_training_steps_kernel_vs_torch(kernel, tmp_path):
     rel = ((losses["on"] - losses["off"]).abs() / losses["off"].abs()).max()
     print(f"largest relative loss difference over 20 steps: {float(rel):.2e}")
     assert rel < 1e-4, (rel, losses)
+
+
+def _kernel_env(tmp_path, **extra):
+    env = dict(os.environ, SOFTNERF_KERNEL_DIR=str(tmp_path / "kernels"), **extra)
+    return env
+
+
+_BUILD = "from softnerf.model.hash_kernel import available; import sys; sys.exit(0 if available() else 3)"
+
+
+def test_a_build_killed_half_way_does_not_hang_the_next_command(tmp_path):
+    """The first-hour hazard: killing a process while it builds leaves torch's `lock` file behind, and
+    every later load used to wait on it forever. The next command must build and load the kernel."""
+    if not hash_kernel.available():
+        pytest.skip("the fused CPU hash-grid kernel cannot be built here")
+    env = _kernel_env(tmp_path, SOFTNERF_HASH_KERNEL="on")
+    folder = tmp_path / "kernels" / f"{hash_kernel._EXT_NAME}_{hash_kernel._build_tag()}"
+    first = subprocess.Popen([sys.executable, "-c", _BUILD], env=env, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not (folder / "lock").exists():
+            assert first.poll() is None, "the build ended before it could be killed"
+            assert time.monotonic() < deadline, "the build never took torch's lock"
+            time.sleep(0.05)
+        time.sleep(1.0)  # half-way: the compiler is running
+    finally:
+        os.killpg(first.pid, signal.SIGKILL)  # Ctrl-C kills the whole group: python, ninja, the compiler
+        first.wait()
+    assert (folder / "lock").exists()  # the hazard is there: torch's baton was left behind
+    second = subprocess.run(
+        [sys.executable, "-c", _BUILD], env=env, capture_output=True, text=True, timeout=400
+    )
+    assert second.returncode == 0, second.stderr[-2000:]
+    assert not (folder / "lock").exists()
+
+
+@pytest.mark.parametrize("mode, rc", [("auto", 3), ("on", 1)])
+def test_waiting_for_another_build_is_said_and_bounded(tmp_path, mode, rc):
+    """While another process holds the build lock, a load says so in one line, naming the switch, and
+    gives up after SOFTNERF_KERNEL_WAIT seconds: "auto" falls back to the torch path, "on" fails."""
+    env = _kernel_env(tmp_path, SOFTNERF_HASH_KERNEL=mode, SOFTNERF_KERNEL_WAIT="1")
+    folder = tmp_path / "kernels" / f"{hash_kernel._EXT_NAME}_{hash_kernel._build_tag()}"
+    folder.mkdir(parents=True)
+    with filelock.FileLock(str(folder) + ".build-lock"):
+        code = _BUILD if mode == "auto" else _BUILD.replace("available()", "available(required=True)")
+        code = "import logging; logging.basicConfig(level=logging.WARNING); " + code
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == rc, out.stderr[-2000:]
+    assert "waiting for another process to build" in out.stderr and "SOFTNERF_HASH_KERNEL=off" in out.stderr
+    if mode == "auto":
+        assert "pure-PyTorch" in out.stderr
+
+
+def test_kernel_wait_is_checked(monkeypatch):
+    monkeypatch.setenv(hash_kernel.WAIT_VAR, "soon")
+    with pytest.raises(ValueError, match="SOFTNERF_KERNEL_WAIT"):
+        hash_kernel._wait_limit()
+
+
+def test_each_environment_has_its_own_build_folder(monkeypatch):
+    monkeypatch.delenv(hash_kernel.DIR_VAR, raising=False)
+    folder = hash_kernel.kernel_dir()
+    if sys.prefix != sys.base_prefix:
+        assert Path(sys.prefix) in folder.parents
+    assert "torch_extensions" not in str(folder)

@@ -4,9 +4,19 @@ and SOFTNERF_HASH_KERNEL switches both.
 
 `csrc/hash_grid.cpp` holds three operators (forward, backward, double backward) with the maths of the
 pure-PyTorch `HashGrid.forward_torch`, threaded with OpenMP (at::parallel_for, over levels and points),
-float32 and float64. It is built with torch.utils.cpp_extension on first use, for this CPU
-(-march=native, a generic build if that fails): 30-60 s on a 2-core machine, once; torch caches the
-build in TORCH_EXTENSIONS_DIR (default ~/.cache/torch_extensions), one folder per source version.
+float32 and float64. It is built with torch.utils.cpp_extension on first use (scripts/setup.sh does it
+during the install), for this CPU (-march=native, a generic build if that fails): 30-60 s on a 2-core
+machine, once.
+
+Where it is built, and why it cannot hang: each Python environment has a private build folder
+(`kernel_dir()`: inside the venv, else ~/.cache/softnerf/kernels/<hash of sys.prefix>; SOFTNERF_KERNEL_DIR
+overrides), one subfolder per source version, so two checkouts never rebuild each other's kernel. torch
+guards a build with a `lock` file that stays behind when the builder is killed, and every later load then
+waits on it forever. Here a build runs under an OS lock (`filelock`, released by the kernel when its
+holder dies); whoever holds it knows that any torch `lock` left in the folder is stale, and removes it.
+A process that has to wait for another's build says so in one line, and gives up after
+SOFTNERF_KERNEL_WAIT seconds (default 600): "auto" then takes the pure-PyTorch path, "on" fails. A build
+that fails in a folder a killed build left behind is retried once in an emptied folder.
 
 Which path a CPU HashGrid takes is set by the environment variable SOFTNERF_HASH_KERNEL, or per module by
 `HashGrid.kernel` (which wins when not None):
@@ -35,12 +45,15 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+import filelock
 import torch
 from torch.autograd.function import once_differentiable
 
 log = logging.getLogger(__name__)
 
 ENV_VAR = "SOFTNERF_HASH_KERNEL"
+DIR_VAR = "SOFTNERF_KERNEL_DIR"  # the build folder (default: kernel_dir())
+WAIT_VAR = "SOFTNERF_KERNEL_WAIT"  # seconds to wait for another process's build (default 600)
 MODES = ("auto", "off", "on")
 SOURCE = Path(__file__).parent / "csrc" / "hash_grid.cpp"
 # built into the same library: the decoder's fused softplus (softnerf.model.activations)
@@ -92,20 +105,82 @@ def _build_tag() -> str:
     return key.hexdigest()[:12]
 
 
-def _build() -> None:
+def kernel_dir() -> Path:
+    """This Python environment's private build folder: $SOFTNERF_KERNEL_DIR, else inside the venv
+    (deleted with it), else, for a system or read-only environment, ~/.cache/softnerf/kernels/<hash of
+    sys.prefix>."""
+    if os.environ.get(DIR_VAR):
+        return Path(os.environ[DIR_VAR]).expanduser()
+    venv = Path(sys.prefix) / "var" / "softnerf-kernels"
+    if sys.prefix != sys.base_prefix and os.access(sys.prefix, os.W_OK):
+        return venv
+    tag = hashlib.sha1(str(Path(sys.prefix).resolve()).encode()).hexdigest()[:10]
+    return Path.home() / ".cache" / "softnerf" / "kernels" / tag
+
+
+def _wait_limit() -> float:
+    raw = os.environ.get(WAIT_VAR, "600").strip()
+    try:
+        value = float(raw)
+    except ValueError:
+        raise ValueError(f"{WAIT_VAR}: expected a number of seconds, got {raw!r}") from None
+    if not value >= 0:
+        raise ValueError(f"{WAIT_VAR}: expected a number of seconds >= 0, got {raw!r}")
+    return value
+
+
+def _load(name: str, cflags: list[str]) -> None:
+    """cpp_extension.load into kernel_dir()/name, under the OS lock; a stale torch `lock` is removed, and
+    a failed build in a folder a killed build left is retried once from an empty folder."""
     from torch.utils import cpp_extension
 
-    _ensure_ninja_on_path()
-    log.info("loading the fused CPU hash-grid kernel (built on first use, then cached)")
-    common = {"sources": [str(p) for p in SOURCES], "extra_ldflags": ["-fopenmp"], "is_python_module": False}
-    try:  # tuned for this CPU (AVX2 / AVX-512 where present): about twice as fast as the generic build
-        cpp_extension.load(
-            name=f"{_EXT_NAME}_{_build_tag()}", extra_cflags=["-O3", "-fopenmp", "-march=native"], **common
+    folder = kernel_dir() / name
+    folder.mkdir(parents=True, exist_ok=True)
+    guard = filelock.FileLock(str(folder) + ".build-lock")
+    limit = _wait_limit()
+    try:
+        guard.acquire(timeout=0)
+    except filelock.Timeout:
+        log.warning(
+            "waiting for another process to build the fused CPU kernel in %s (up to %.0f s, %s; "
+            "%s=off skips the kernel)", folder, limit, WAIT_VAR, ENV_VAR,
         )
+        try:
+            guard.acquire(timeout=limit)
+        except filelock.Timeout:
+            raise TimeoutError(
+                f"another process held the kernel build lock {guard.lock_file} for {limit:.0f} s"
+            ) from None
+    try:
+        left = folder / "lock"  # torch's baton: nobody builds here without our lock, so it is stale
+        leftover = left.exists()
+        if leftover:
+            log.info("removing the lock a killed kernel build left in %s", folder)
+            left.unlink(missing_ok=True)
+        common = {"sources": [str(p) for p in SOURCES], "extra_ldflags": ["-fopenmp"], "is_python_module": False}
+        try:
+            cpp_extension.load(name=name, extra_cflags=cflags, build_directory=str(folder), **common)
+        except Exception:
+            if not leftover:
+                raise
+            log.info("the build in %s failed after a killed build; rebuilding from scratch", folder)
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir(parents=True, exist_ok=True)
+            cpp_extension.load(name=name, extra_cflags=cflags, build_directory=str(folder), **common)
+    finally:
+        guard.release()
+
+
+def _build() -> None:
+    _ensure_ninja_on_path()
+    log.info("loading the fused CPU hash-grid kernel (built on first use, then cached in %s)", kernel_dir())
+    try:  # tuned for this CPU (AVX2 / AVX-512 where present): about twice as fast as the generic build
+        _load(f"{_EXT_NAME}_{_build_tag()}", ["-O3", "-fopenmp", "-march=native"])
+    except TimeoutError:
+        raise
     except Exception as exc:  # e.g. a compiler without -march=native
         log.info("native build failed (%s); building the generic one", type(exc).__name__)
-        name = f"{_EXT_NAME}_generic_{_build_tag()}"
-        cpp_extension.load(name=name, extra_cflags=["-O3", "-fopenmp"], **common)
+        _load(f"{_EXT_NAME}_generic_{_build_tag()}", ["-O3", "-fopenmp"])
     torch.ops.softnerf_hash.double_backward  # noqa: B018 (raises if the operators did not register)
     torch.ops.softnerf_act.softplus_double_backward  # noqa: B018
 
