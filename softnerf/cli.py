@@ -36,6 +36,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "damage": ("softnerf.experiments.damage_scenario:damage_command", "damage detection and recovery"),
     "import-video": ("softnerf.data.real.commands:import_video", "videos/photos of a real robot -> dataset"),
     "capture": ("softnerf.data.real.commands:simulate_capture", "simulate a hand-held video capture"),
+    "capture-plan": ("softnerf.data.commands:capture_plan", "the cable settings to film: corners, then a fill"),
     "bench": ("softnerf.experiments.commands:bench", "reproduction benchmarks (Table II / Fig. 4)"),
     "view": ("softnerf.viewer.commands:view", "interactive 3D viewer of a self-model in the browser (viser)"),
     "demo": ("softnerf.experiments.demo:demo", "the quick-start job: small dataset, short training, report"),

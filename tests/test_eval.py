@@ -21,6 +21,8 @@ from softnerf.eval import commands
 from softnerf.eval.body import fit_body
 from softnerf.eval.evaluate import evaluate, format_table, markdown_table, sorted_configs
 from softnerf.eval.metrics import (
+    WRONG_DIRECTION_DEG,
+    bend_angle,
     ALL_KEYS,
     MESH_KEYS,
     SHAPE_KEYS,
@@ -746,3 +748,33 @@ def test_cable_coverage_on_a_square_and_a_triangle():
         cable_coverage(triangle, corners, rng3)
     with pytest.raises(ValueError, match="no training settings"):
         cable_coverage(np.zeros((0, 3)), queries, rng3)
+
+
+def _analytic_bend_angle(bend: float, toward_pred, toward_gt=(0.0, 1.0, 0.0)) -> float:
+    rest = np.array([L_TUBE, 0.0, 0.0])
+    a, b = tube_tip(L_TUBE, bend, toward_pred) - rest, tube_tip(L_TUBE, bend, toward_gt) - rest
+    return math.degrees(math.acos(a @ b / np.linalg.norm(a) / np.linalg.norm(b)))
+
+
+@pytest.mark.parametrize(
+    "toward, wrong",
+    [
+        ((0.0, 1.0, 0.0), False),
+        ((0.0, 0.0, 1.0), True),
+        ((0.0, -1.0, 0.0), True),
+        ((0.0, math.cos(0.5), math.sin(0.5)), False),
+    ],  # fmt: skip
+    ids=["same", "perpendicular", "mirrored", "29-degrees-around-the-axis"],
+)
+def test_bend_angle_measures_the_direction_of_the_tip_deflection(toward, wrong):
+    """The angle between the predicted and true tip deflections from the straight rest pose, against
+    the arcs' closed form; wrong-direction bends (> 45 degrees) are told from right ones."""
+    gt_points = sample_surface(tube(L_TUBE, R_TUBE, 60.0), N, seed=1)
+    got = shape_metrics(sample_surface(tube(L_TUBE, R_TUBE, 60.0, toward), N, seed=0), gt_points)
+    assert got["bend_angle_deg"] == pytest.approx(_analytic_bend_angle(60.0, toward), abs=3.0)
+    assert (got["bend_angle_deg"] > WRONG_DIRECTION_DEG) is wrong
+
+
+def test_bend_angle_is_not_measured_on_a_straight_truth():
+    assert math.isnan(bend_angle(np.array([0.1, 0.02, 0.0]), np.array([0.15, 0.001, 0.0]), 0.15))
+    assert bend_angle(np.array([0.15, 0.0, 0.0]), np.array([0.1, 0.05, 0.0]), 0.15) == 90.0

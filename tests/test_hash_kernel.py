@@ -320,7 +320,9 @@ def test_waiting_for_another_build_is_said_and_bounded(tmp_path, mode, rc):
     with filelock.FileLock(str(folder) + ".build-lock"):
         code = _BUILD if mode == "auto" else _BUILD.replace("available()", "available(required=True)")
         code = "import logging; logging.basicConfig(level=logging.WARNING); " + code
-        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+        out = subprocess.run(
+            [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120
+        )
     assert out.returncode == rc, out.stderr[-2000:]
     assert "waiting for another process to build" in out.stderr and "SOFTNERF_HASH_KERNEL=off" in out.stderr
     if mode == "auto":

@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
+import errno
 import time
+from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 import tyro
 
 from softnerf.data.dataset import load_dataset
+from softnerf.data.settings import Design, training_settings, uniform_settings
 from softnerf.data.simulate import SimulateConfig, simulate_dataset
+from softnerf.robot import TrunkSpec
+from softnerf.utils import atomic_write_text
 
 
 def simulate(config: Annotated[SimulateConfig, tyro.conf.arg(name="")]) -> None:
@@ -17,9 +23,10 @@ def simulate(config: Annotated[SimulateConfig, tyro.conf.arg(name="")]) -> None:
     path = simulate_dataset(config, progress=True)
     ds = load_dataset(path, check_images=False)
     cam = ds.frames[0].camera
-    n_train, n_test = len(ds.configs("train")), len(ds.configs("test"))
+    n_train, n_test, n_val = (len(ds.configs(s)) for s in ("train", "test", "val"))
+    val = f", {n_val} val" if n_val else ""
     print(
-        f"wrote {path}: {len(ds.configs())} configurations ({n_train} train, {n_test} test) x "
+        f"wrote {path}: {len(ds.configs())} configurations ({n_train} train, {n_test} test{val}) x "
         f"{len(ds.frames) // max(len(ds.configs()), 1)} views at {cam.width}x{cam.height}, "
         f"{len(ds.frames)} images, in {time.perf_counter() - start:.1f} s"
     )
@@ -27,3 +34,53 @@ def simulate(config: Annotated[SimulateConfig, tyro.conf.arg(name="")]) -> None:
     unconverged = [c for c in ds.configs() if not ds.config_info(c).get("converged", True)]
     if unconverged:
         print(f"  warning: the mechanics did not converge for configurations {unconverged}")
+
+
+def capture_plan(
+    robot: Path | None = None,
+    settings: int = 20,
+    design: Design = "extremes",
+    test: int = 0,
+    seed: int = 0,
+    out: Path | None = None,
+    overwrite: bool = False,
+) -> None:
+    """The cable settings to film (softnerf.data.settings): the range's corners, then a space-filling
+    fill, so that later commands are interpolations. Prints them, or writes a cables.csv for
+    `softnerf import-video --cables` (one row per setting; `--test` more rows drawn uniformly, to hold out).
+
+    Args:
+        robot: the robot.json whose cable_length_range to plan in (default: the built-in trunk).
+        settings: training settings to film.
+        design: extremes (corners, then fill) or halton.
+        test: uniform settings to film as well and hold out.
+        seed: seed of the fill and of the held-out draws.
+        out: the CSV to write (refused if it exists, unless --overwrite).
+        overwrite: replace an existing --out.
+    """
+    spec = TrunkSpec() if robot is None else TrunkSpec.load(robot)
+    box = np.asarray(spec.cable_length_range, dtype=np.float64)
+    if design == "pool":
+        raise ValueError(
+            "design: capture-plan takes extremes or halton (pool is the simulator's legacy draw)"
+        )
+    if settings < 1 or test < 0:
+        raise ValueError(f"settings: must be >= 1 and test >= 0, got {settings} and {test}")
+    rows = np.vstack([training_settings(box, settings, design, seed), uniform_settings(box, test, seed)])
+    split = ["train"] * settings + ["test"] * test
+    header = ["name", *spec.cable_names, "split"]
+    lines = [",".join(header)] + [
+        ",".join([f"setting{i:03d}", *(f"{v:.6f}" for v in row), s])
+        for i, (s, row) in enumerate(zip(split, rows))
+    ]
+    text = "\n".join(lines) + "\n"
+    if out is None:
+        print(text, end="")
+        return
+    out = Path(out)
+    if out.is_symlink() or (out.exists() and not out.is_file()):
+        raise ValueError(f"{out}: out: not a regular file; give a new file name")
+    if out.exists() and not overwrite:
+        raise FileExistsError(errno.EEXIST, "exists; pass --overwrite to replace it", str(out))
+    atomic_write_text(out, text)
+    print(f"wrote {out}: {settings} settings to film ({design}){f' and {test} to hold out' if test else ''}")

@@ -24,7 +24,6 @@ from typing import Any, Literal
 import numpy as np
 import trimesh
 from PIL import Image, ImageDraw
-from scipy.stats import qmc
 from tqdm import tqdm
 
 from softnerf.data.cameras import Camera, camera_rig, rig_radius_for_box
@@ -37,6 +36,7 @@ from softnerf.data.dataset import (
     view_name,
     write_png,
 )
+from softnerf.data.settings import DESIGNS, Design, halton_settings, training_settings, uniform_settings
 from softnerf.data.raycast import RayCaster, make_backdrop, robot_surface
 from softnerf.robot import TrunkSpec, simulate_shapes, workspace_box
 from softnerf.utils import check_writable, die_with_parent, fault_point
@@ -102,6 +102,12 @@ class SimulateConfig:
     """also write depth maps: depth/*.png, 16-bit, depth along each camera's viewing axis in units of 0.1 mm
     (transforms.json: depth_file_path per frame, depth_unit_scale_factor = 1e-4 metres per unit, 0 = no
     surface); nerfstudio reads them with --depth-unit-scale-factor 1e-4 (its default 1e-3 is millimetres)."""
+    settings: Design = "pool"
+    """how the cable settings are chosen (softnerf.data.settings): pool (one Halton pool, test and val a
+    random subset of it), halton (training Halton, test and val uniform), extremes (training: the cable
+    box's corners, then a space-filling fill; test and val uniform, the same as halton's)."""
+    val_configs: int = 0
+    """configurations held out for validation (split "val"): for choosing settings, never scored as test."""
     robot: Path | None = None
     """a robot.json (`TrunkSpec`: geometry, material, cables, any cable count) to simulate instead of
     the default 4-cable trunk; a dataset's own robot.json is one."""
@@ -121,6 +127,15 @@ class SimulateConfig:
             raise ValueError(
                 f"test_configs: must be in [0, configs - 1] = [0, {sizes.configs - 1}], "
                 f"got {sizes.test_configs}"
+            )
+        if self.settings not in DESIGNS:
+            raise ValueError(
+                f"settings: unknown design {self.settings!r}; expected one of {', '.join(DESIGNS)}"
+            )
+        if not 0 <= self.val_configs < sizes.configs - sizes.test_configs:
+            raise ValueError(
+                f"val_configs: must be in [0, configs - test_configs - 1] = "
+                f"[0, {sizes.configs - sizes.test_configs - 1}], got {self.val_configs}"
             )
         if self.damage < 0:
             raise ValueError(f"damage: the number of removed discs must be >= 0, got {self.damage}")
@@ -146,17 +161,34 @@ RIG_DISTANCE_FACTOR = 2.5
 robot) more pixels once the box is fitted into the image; 2.5 is within 10 % of the orthographic limit."""
 
 
-def sample_cable_lengths(length_range: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
-    """(n, C) cable lengths spread quasi-randomly (scrambled Halton) over [min, max] per cable."""
-    length_range = np.asarray(length_range, dtype=np.float64)
-    unit = qmc.Halton(d=len(length_range), scramble=True, seed=np.random.default_rng([seed, 0])).random(n)
-    return length_range[:, 0] + unit * (length_range[:, 1] - length_range[:, 0])
+sample_cable_lengths = halton_settings  # (n, C) scrambled Halton over the range; the "pool" design's pool
 
 
 def choose_test_configs(n_configs: int, n_test: int, seed: int = 0) -> np.ndarray:
     """Sorted ids of the held-out configurations: a seeded random subset of range(n_configs)."""
     rng = np.random.default_rng([seed, 1])
     return np.sort(rng.choice(n_configs, size=n_test, replace=False))
+
+
+def dataset_settings(
+    length_range: np.ndarray, n_configs: int, n_test: int, n_val: int, design: str, seed: int
+) -> tuple[np.ndarray, list[str]]:
+    """(configs, C) cable lengths and each configuration's split, for a design (softnerf.data.settings).
+    "pool": a Halton pool, test ids as `choose_test_configs` (unchanged), val a seeded subset of the rest.
+    Else: the design's training settings, then the uniform test settings, then the validation ones."""
+    if design == "pool":
+        lengths = halton_settings(length_range, n_configs, seed)
+        splits = ["train"] * n_configs
+        for c in choose_test_configs(n_configs, n_test, seed):
+            splits[c] = "test"
+        rest = [c for c in range(n_configs) if splits[c] == "train"]
+        for c in np.random.default_rng([seed, 3]).choice(rest, size=n_val, replace=False):
+            splits[int(c)] = "val"
+        return lengths, splits
+    n_train = n_configs - n_test - n_val
+    held = uniform_settings(length_range, n_test + n_val, seed)
+    lengths = np.vstack([training_settings(length_range, n_train, design, seed), held])
+    return lengths, ["train"] * n_train + ["test"] * n_test + ["val"] * n_val
 
 
 def dataset_cameras(scene_box: np.ndarray, views: int, resolution: int) -> tuple[list[Camera], float]:
@@ -266,8 +298,9 @@ def _simulate_locked(cfg: SimulateConfig, spec: TrunkSpec | None, progress: bool
     length_range = np.asarray(intact.cable_length_range, dtype=np.float64)
     offset = damage_offset(intact, spec)
     scene_box = np.asarray(workspace_box(spec), dtype=np.float64)
-    lengths = sample_cable_lengths(length_range, n_configs, cfg.seed)
-    test_ids = set(choose_test_configs(n_configs, n_test, cfg.seed).tolist())
+    lengths, splits = dataset_settings(
+        length_range, n_configs, n_test, cfg.val_configs, cfg.settings, cfg.seed
+    )
     cameras, radius = dataset_cameras(scene_box, n_views, res)
     names = [[view_name(c, v, n_views) for v in range(n_views)] for c in range(n_configs)]
 
@@ -281,7 +314,13 @@ def _simulate_locked(cfg: SimulateConfig, spec: TrunkSpec | None, progress: bool
         "damage": damage,
         "backdrop": backdrop,
         "depth": depth,
-        "sampler": "scrambled Halton over cable_length_range",
+        "val_configs": cfg.val_configs,
+        "settings": cfg.settings,
+        "sampler": {
+            "pool": "scrambled Halton over cable_length_range",
+            "halton": "training: scrambled Halton; test, val: uniform over cable_length_range",
+            "extremes": "training: the range's corners, then a farthest-point fill; test, val: uniform",
+        }[cfg.settings],
         "damage_offset": offset.tolist(),
         "rig": {"center": scene_box.mean(axis=0).tolist(), "radius": radius, "views": n_views},
     }
@@ -313,7 +352,7 @@ def _simulate_locked(cfg: SimulateConfig, spec: TrunkSpec | None, progress: bool
         ]
         counts = _run_jobs(jobs, workers, progress)
         for c, shape in enumerate(shapes):
-            split = "test" if c in test_ids else "train"
+            split = splits[c]
             writer.write_mesh(c, shape.mesh)
             writer.add_config(
                 c,
@@ -338,7 +377,7 @@ def _simulate_locked(cfg: SimulateConfig, spec: TrunkSpec | None, progress: bool
                     depth=f"depth/{names[c][v]}.png" if depth else None,
                 )
         writer.write_robot(spec.to_dict())
-        _write_preview(writer, names, sorted(test_ids))
+        _write_preview(writer, names, [c for c in range(n_configs) if splits[c] == "test"])
     return out
 
 

@@ -58,6 +58,8 @@ log = logging.getLogger(__name__)
 DEFAULT_POINTS = 50_000
 COMPLETION_THRESHOLD_M = 0.02
 TIP_DIRECTION_M = 0.01  # the ground truth's end direction, for tip_along_mm
+WRONG_DIRECTION_DEG = 45.0  # a bend whose predicted deflection is further than this from the truth's
+MIN_DEFLECTION = 0.1  # bend_angle_deg is measured where the true tip leaves the rest axis by >= this x length
 FSCORE_THRESHOLDS_M = {"fscore_1mm": 0.001, "fscore_2mm": 0.002, "fscore_5mm": 0.005}
 PERCENTILE = 95.0
 # body coordinate ranges of the three parts of `shape_metrics` (the last one includes 1.0)
@@ -75,7 +77,7 @@ MESH_KEYS = (
     "p95_pred_to_gt_mm",
     "p95_gt_to_pred_mm",
 )
-SHAPE_KEYS = ("tip_error_mm", "tip_along_mm", *BODY_PARTS)
+SHAPE_KEYS = ("tip_error_mm", "tip_along_mm", "bend_angle_deg", *BODY_PARTS)
 MASK_KEYS = ("mask_mse", "mask_iou")
 ALL_KEYS = MESH_KEYS + SHAPE_KEYS + MASK_KEYS
 # keys where larger is better (ratios, F-scores, IoU); the others are errors, and tip_along_mm is signed
@@ -195,12 +197,29 @@ def shape_metrics(
     out = {
         "tip_error_mm": 1000.0 * float(np.linalg.norm(offset)),
         "tip_along_mm": 1000.0 * float(offset @ direction) / norm if norm > 0 else math.nan,
+        "bend_angle_deg": bend_angle(pred_body.tip, gt_body.tip, float(arc[-1])),
     }
     u = gt_body.coordinate
     for key, (lo, hi) in BODY_PARTS.items():
         part = (u >= lo) & ((u < hi) if hi < 1.0 else (u <= hi))
         out[key] = 1000.0 * float(d_gt_to_pred[part].mean()) if part.any() else math.nan
     return out
+
+
+def bend_angle(pred_tip: np.ndarray, gt_tip: np.ndarray, length: float) -> float:
+    """The angle (degrees) between the predicted and the true tip deflection, a deflection being the tip's
+    offset from the straight rest pose's tip (the base at the origin, `length` along +X). NaN where the
+    true tip is within `MIN_DEFLECTION` x length of that pose (a bend with no direction to get wrong).
+    A prediction is a wrong-direction bend where this exceeds `WRONG_DIRECTION_DEG`."""
+    rest = np.array([length, 0.0, 0.0])
+    true, pred = np.asarray(gt_tip, float) - rest, np.asarray(pred_tip, float) - rest
+    if not length > 0 or np.linalg.norm(true) < MIN_DEFLECTION * length:
+        return math.nan
+    norm = float(np.linalg.norm(pred))
+    if norm == 0.0:
+        return 90.0  # no bend at all: as far from the truth's direction as a perpendicular one
+    cos = float(true @ pred) / (float(np.linalg.norm(true)) * norm)
+    return math.degrees(math.acos(max(-1.0, min(1.0, cos))))
 
 
 def mesh_metrics(
@@ -340,6 +359,9 @@ def summary_metrics(per_config: dict[str, dict[str, float]]) -> dict[str, dict[s
 
 __all__ = [
     "ALL_KEYS",
+    "MIN_DEFLECTION",
+    "WRONG_DIRECTION_DEG",
+    "bend_angle",
     "BODY_PARTS",
     "DEFAULT_POINTS",
     "HIGHER_IS_BETTER",

@@ -143,7 +143,11 @@ def _load(name: str, cflags: list[str]) -> None:
     except filelock.Timeout:
         log.warning(
             "waiting for another process to build the fused CPU kernel in %s (up to %.0f s, %s; "
-            "%s=off skips the kernel)", folder, limit, WAIT_VAR, ENV_VAR,
+            "%s=off skips the kernel)",
+            folder,
+            limit,
+            WAIT_VAR,
+            ENV_VAR,
         )
         try:
             guard.acquire(timeout=limit)
@@ -157,7 +161,11 @@ def _load(name: str, cflags: list[str]) -> None:
         if leftover:
             log.info("removing the lock a killed kernel build left in %s", folder)
             left.unlink(missing_ok=True)
-        common = {"sources": [str(p) for p in SOURCES], "extra_ldflags": ["-fopenmp"], "is_python_module": False}
+        common = {
+            "sources": [str(p) for p in SOURCES],
+            "extra_ldflags": ["-fopenmp"],
+            "is_python_module": False,
+        }
         try:
             cpp_extension.load(name=name, extra_cflags=cflags, build_directory=str(folder), **common)
         except Exception:
