@@ -77,7 +77,8 @@ def run_robot(name: str, args: argparse.Namespace) -> dict:
     spec, robot_args = robot_spec(name)
     env = dict(os.environ, OMP_NUM_THREADS="1")
     configs = args.settings + args.test + args.val
-    tag = f"{name}_{args.design}_n{args.settings}_t{args.test}_v{args.val}_{args.views}x{args.resolution}_s{args.seed}"
+    sizes = f"n{args.settings}_t{args.test}_v{args.val}_{args.views}x{args.resolution}"
+    tag = f"{name}_{args.design}_{sizes}_s{args.seed}"
     data = args.out / "data" / tag
     if not (data / "transforms.json").exists():
         subprocess.run(
@@ -90,8 +91,8 @@ def run_robot(name: str, args: argparse.Namespace) -> dict:
     run = args.out / "runs" / f"{tag}_{args.preset}_i{args.iters or 'preset'}_ts{args.train_seed}"
     train = [
         sys.executable, "-m", "softnerf.cli", "train", "--data", str(data), "--out", str(run),
-        "--preset", args.preset, "--train.threads", "1", "--train.seed", str(args.train_seed), "--no-progress",
-        *args.extra,
+        "--preset", args.preset, "--train.threads", "1", "--train.seed", str(args.train_seed),
+        "--no-progress", *args.extra,
     ]  # fmt: skip
     if args.iters:
         train += ["--iters", str(args.iters)]

@@ -7,14 +7,16 @@ commands start fast.
 
 Errors: bad input (a ValueError, the field named by the raiser) and every file-system error (OSError:
 missing, read-only, a folder where a file goes, a file where a folder goes, a truncated file) is one
-line naming the path on stderr and exit status 1, never a traceback. `-v` / `-q` before the command set
-the logging level (INFO / ERROR; WARNING by default) of the one stderr handler of the `softnerf` logger.
+line naming the path on stderr and exit status 1, never a traceback. `-v` / `-q`, before or after the
+command, set the logging level (INFO / ERROR; WARNING by default) of the one stderr handler of the
+`softnerf` logger. Progress bars (tqdm) are drawn only on a terminal, and never with `-q` or `--no-progress`.
 """
 
 from __future__ import annotations
 
 import importlib
 import logging
+import os
 import sys
 
 import tyro
@@ -36,7 +38,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "damage": ("softnerf.experiments.damage_scenario:damage_command", "damage detection and recovery"),
     "import-video": ("softnerf.data.real.commands:import_video", "videos/photos of a real robot -> dataset"),
     "capture": ("softnerf.data.real.commands:simulate_capture", "simulate a hand-held video capture"),
-    "capture-plan": ("softnerf.data.commands:capture_plan", "the cable settings to film: corners, then a fill"),
+    "capture-plan": (
+        "softnerf.data.commands:capture_plan",
+        "the cable settings to film: corners, then a fill",
+    ),
     "bench": ("softnerf.experiments.commands:bench", "reproduction benchmarks (Table II / Fig. 4)"),
     "view": ("softnerf.viewer.commands:view", "interactive 3D viewer of a self-model in the browser (viser)"),
     "demo": ("softnerf.experiments.demo:demo", "the quick-start job: small dataset, short training, report"),
@@ -46,10 +51,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
 def _usage() -> str:
     width = max(len(n) for n in COMMANDS)
     lines = [
-        "usage: softnerf [-v | -q] COMMAND [options]   (softnerf COMMAND --help for its options)",
+        "usage: softnerf [-v | -q] [--no-progress] COMMAND [options]   (softnerf COMMAND --help for its options)",
         "",
         "  -v, --verbose  also show progress notes (logging level INFO; -vv: DEBUG)",
-        "  -q, --quiet    show errors only (no warnings)",
+        "  -q, --quiet    show errors only (no warnings, no progress bars)",
+        "  --no-progress  no progress bars (they are drawn only on a terminal anyway)",
+        "  (these three may also come after the command)",
         "",
         "commands:",
     ]
@@ -99,11 +106,27 @@ def error_line(exc: BaseException) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
-    verbosity = 0
-    while argv and argv[0] in ("-v", "-vv", "--verbose", "-q", "--quiet"):
-        flag = argv.pop(0)
-        verbosity = -1 if flag in ("-q", "--quiet") else verbosity + (2 if flag == "-vv" else 1)
+    verbosity, progress = 0, None
+    rest = []
+    for i, flag in enumerate(argv):  # -v / -q / --no-progress before or after the command
+        if flag == "--":
+            rest += argv[i:]
+            break
+        if flag in ("-v", "-vv", "--verbose"):
+            verbosity = max(verbosity, 0) + (2 if flag == "-vv" else 1)
+        elif flag in ("-q", "--quiet"):
+            verbosity = -1
+        elif flag == "--no-progress":
+            progress = False
+        else:
+            rest.append(flag)
+    argv = rest
     setup_logging(verbosity)
+    if progress is False or verbosity < 0 or not sys.stderr.isatty():
+        # tqdm reads its defaults from TQDM_* (here and in worker processes): bars only on a terminal
+        os.environ["TQDM_DISABLE"] = "1"
+    if progress is False and argv and argv[0] == "train":
+        argv.append("--no-progress")  # train also skips its own per-log-row lines
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())
         return

@@ -90,7 +90,7 @@ def test_read_cables_csv(tmp_path: Path) -> None:
         ("name,a,b\nv0,0.19,abc\n", "line 2: b: not a number ('abc')"),
         ("name,a,b\nv0,0.19,0.2\nv0,0.18,0.21\n", "line 3: name: 'v0' appears twice"),
         ("name,a,b\nv0,0.19,-0.2\n", "line 2: b: cable lengths are positive"),
-        ("name,a,split\nv0,0.19,val\n", "line 2: split: expected train or test"),
+        ("name,a,split\nv0,0.19,dev\n", "line 2: split: expected train, val or test"),
     ],
 )
 def test_read_cables_csv_errors(tmp_path: Path, text: str, expect: str) -> None:

@@ -88,7 +88,7 @@ class CableTable:
         names: actuation names (first column), in file order.
         cable_names: the header's cable columns.
         lengths: (A, C) metres.
-        splits: per actuation "train" / "test", or None when the file has no split column.
+        splits: per actuation "train" / "val" / "test" (val: held out for choosing settings), or None when the file has no split column.
     """
 
     path: Path
@@ -141,8 +141,8 @@ def read_cables_csv(path: str | os.PathLike[str]) -> CableTable:
         split = None
         if split_col is not None:
             split = cells[split_col]
-            if split not in ("train", "test"):
-                raise CaptureError(f"{path}: line {line}: split: expected train or test, got {split!r}")
+            if split not in ("train", "val", "test"):
+                raise CaptureError(f"{path}: line {line}: split: expected train, val or test, got {split!r}")
         names.append(name)
         lengths.append(values)
         splits.append(split)
@@ -274,7 +274,7 @@ def _splits(table: CableTable, test_configs: tuple[str, ...]) -> list[str]:
     splits = []
     for i, s in enumerate(table.splits):
         splits.append("test" if i in test else (s or "train"))
-    if all(s == "test" for s in splits):
+    if all(s != "train" for s in splits):
         raise ValueError("test_configs: every actuation is held out; at least one must be for training")
     return splits
 
