@@ -118,7 +118,8 @@ def run_robot(name: str, args: argparse.Namespace) -> dict:
         if not (target / "metrics.json").exists():
             subprocess.run(
                 [sys.executable, "-m", "softnerf.cli", "eval", "--run", str(run), "--data", str(data),
-                 "--split", split, "--resolution", str(args.resolution_eval), "--views", "0", "--out", str(target)],
+                 "--split", split, "--resolution", str(args.resolution_eval), "--views", "0",
+                 "--out", str(target)],
                 check=True, env=env, cwd=ROOT,
             )  # fmt: skip
         out[key] = split_record(json.loads((target / "metrics.json").read_text()))
@@ -141,7 +142,10 @@ def _f(v) -> str:
 
 
 def table(robots: list[dict]) -> str:
-    head = "| robot | cables | length | split | F@1mm | F@2mm | F@5mm | tip median mm | tip worst mm | wrong dir. | in hull |"
+    head = (
+        "| robot | cables | length | split | F@1mm | F@2mm | F@5mm | tip median mm | tip worst mm "
+        "| wrong dir. | in hull |"
+    )
     lines = [head, "|" + "---|" * 11]
     for r in robots:
         for key in ("heldout", "val", "train"):

@@ -51,7 +51,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 def _usage() -> str:
     width = max(len(n) for n in COMMANDS)
     lines = [
-        "usage: softnerf [-v | -q] [--no-progress] COMMAND [options]   (softnerf COMMAND --help for its options)",
+        "usage: softnerf [-v | -q] [--no-progress] COMMAND [options]",
+        "       (softnerf COMMAND --help for its options)",
         "",
         "  -v, --verbose  also show progress notes (logging level INFO; -vv: DEBUG)",
         "  -q, --quiet    show errors only (no warnings, no progress bars)",

@@ -21,11 +21,11 @@ from softnerf.eval import commands
 from softnerf.eval.body import fit_body
 from softnerf.eval.evaluate import evaluate, format_table, markdown_table, sorted_configs
 from softnerf.eval.metrics import (
-    WRONG_DIRECTION_DEG,
-    bend_angle,
     ALL_KEYS,
     MESH_KEYS,
     SHAPE_KEYS,
+    WRONG_DIRECTION_DEG,
+    bend_angle,
     mask_metrics,
     mean_metrics,
     mesh_metrics,

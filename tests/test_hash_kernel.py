@@ -12,7 +12,6 @@ import time
 from pathlib import Path
 
 import filelock
-
 import pytest
 import torch
 
