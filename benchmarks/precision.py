@@ -7,18 +7,14 @@ Rows (each a config made from the `fast` preset, trained with `--iters` and its 
 - `fast`: the preset as it is at this commit;
 - `paper_field`: the `fast` preset as it was before the precision levers (a2fa80f): no silhouette-box
   rays, the NeuS sharpness at the MLP rate; the paper's field (F_k concatenated) in both;
-- `config_error`: `fast` with half of each step's images drawn by their configuration's mask error;
-- `mask_sdf`: `fast` with the silhouette loss on each ray's smallest SDF (`train.w_mask_sdf` 0.1);
-- `deformation`: `fast` with the cable-conditioned warp into a canonical body (`field.deformation`);
-- `warp_only`: the same warp, with F_k no longer concatenated to the grid features, so the cables act
-  only through the warp (`field.no-kinematic-concat`);
 - `backbone`: `fast` with each point unbent along a cable-driven centre line of constant-curvature
   arcs (`field.backbone`, model.backbone); `backbone_only`: the same with no F_k at the decoder;
   `backbone_12`: 12 arcs instead of 6; `backbone_lr`: the warp at 5x the MLPs' learning rate
   (`train.lr_backbone` 5e-3), `backbone_lr3` at 3x (3e-3);
-- `precise`: the `precise` preset (the same config as `backbone_lr3`, under its own preset name);
-- `box_error_map`: `fast` with the error maps on the silhouette's box, 8 x 8 blocks (`train.error_map`);
-- `cable_jitter`: `fast` with noise of 5 % of the range on each image's cable lengths (`train.cable_jitter`).
+- `precise`: the `precise` preset (the same config as `backbone_lr3`, under its own preset name).
+
+Rows of options since deleted as measured no gain (config_error, mask_sdf, deformation, warp_only,
+box_error_map, cable_jitter) are in git history and docs/results/precision.md.
 
 Each row trains in its own process (`softnerf train`, one thread unless `--threads`), then
 `softnerf eval` meshes every test configuration at `--resolution`^3 and scores it
@@ -44,18 +40,12 @@ ROOT = Path(__file__).resolve().parents[1]
 ROWS = {
     "fast": [],
     "paper_field": ["--train.box-rays", "0", "--train.lr-variance", "None"],
-    "config_error": ["--train.config-error-share", "0.5"],
-    "mask_sdf": ["--train.w-mask-sdf", "0.1"],
-    "deformation": ["--field.deformation"],
-    "warp_only": ["--field.deformation", "--field.no-kinematic-concat"],
     "backbone": ["--field.backbone"],
     "backbone_only": ["--field.backbone", "--field.no-kinematic-concat"],
     "backbone_12": ["--field.backbone", "--field.backbone-segments", "12"],
     "backbone_lr": ["--field.backbone", "--train.lr-backbone", "5e-3"],
     "backbone_lr3": ["--field.backbone", "--train.lr-backbone", "3e-3"],
     "precise": ["--preset", "precise"],
-    "box_error_map": ["--train.error-map", "box"],
-    "cable_jitter": ["--train.cable-jitter", "0.05"],
 }  # fmt: skip
 # (metric key, statistic, label, goal, direction) of the goal table
 GOALS = [

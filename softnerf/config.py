@@ -91,19 +91,8 @@ class FieldConfig:
     init_radius: float = 0.5  # geometric initialisation: a sphere of this radius in the unit scene box
     init_variance: float = 0.3  # NeuS: s = exp(10 * variance)
     init_fit_steps: int = 150  # regression steps that make the initial field exactly that sphere
-    # "torch": PyTorch's default init of the kinematic encoder (uniform, variance 1/(3 fan_in)), through
-    # whose ReLU layers F_k's variation across cable settings shrinks ~2.5x each (26x in all at `fast`);
-    # "he": He-normal weights, zero biases, which keep it (measured worse: docs/results/precision.md)
-    kinematic_init: Literal["he", "torch"] = "torch"
     # Cable conditioning. The paper's: F_k concatenated to the grid features (`kinematic_concat`).
-    # Ours, off in the paper's preset: a cable-conditioned warp x_c = x + Delta(gamma(x), F_k) of each
-    # point into a canonical body before the grid (as in D-NeRF), so a bend moves the shape the grid
-    # holds instead of asking the decoder for a new one (see model.fields.DeformationField).
-    deformation: bool = False
     kinematic_concat: bool = True
-    deform_width: int = 64
-    deform_depth: int = 3
-    deform_frequencies: int = 4  # of gamma(x), the warp's positional encoding
     # Ours, off in the presets: unbend each point along a learned centre line (a chain of
     # `backbone_segments` constant-curvature arcs whose curvatures an MLP reads from the cables) into a
     # straight canonical trunk before the grid (model.backbone.BackboneWarp); its base pose and length
@@ -114,20 +103,17 @@ class FieldConfig:
     backbone_depth: int = 3
 
     def __post_init__(self) -> None:
-        if not (self.deformation or self.backbone or self.kinematic_concat):
+        if not (self.backbone or self.kinematic_concat):
             raise ValueError(
-                "field.kinematic_concat: False needs field.deformation or field.backbone: True (the field "
-                "would not see the cables at all)"
+                "field.kinematic_concat: False needs field.backbone: True (the field would not see the "
+                "cables at all)"
             )
-        if self.deformation and self.backbone:
-            raise ValueError("field.deformation and field.backbone: choose one warp, not both")
         _check("field.", self, {
             **{k: (_at_least(1), "an integer >= 1") for k in (
-                "kinematic_width", "kinematic_features", "sdf_width", "color_width", "deform_width",
+                "kinematic_width", "kinematic_features", "sdf_width", "color_width",
                 "backbone_segments", "backbone_width")},
             **{k: (_at_least(2), "an integer >= 2") for k in (
-                "kinematic_depth", "sdf_depth", "color_depth", "deform_depth", "backbone_depth")},
-            "deform_frequencies": (_at_least(0), "an integer >= 0"),
+                "kinematic_depth", "sdf_depth", "color_depth", "backbone_depth")},
             "geo_features": (_at_least(0), "an integer >= 0"),
             "init_radius": (_positive, "a number > 0"),
             "init_fit_steps": (_at_least(0), "an integer >= 0"),
@@ -277,11 +263,6 @@ class TrainConfig:
     w_color: float = 1.0  # Eq. 9
     w_eikonal: float = 0.1
     w_mask: float = 0.1
-    mask_loss_pass_through: bool = False  # Eq. 8's clamp passes the gradient (see model.losses.mask_loss)
-    # ours, 0 in the paper's preset: the silhouette on each ray's smallest SDF (losses.silhouette_sdf_loss)
-    w_mask_sdf: float = 0.0
-    eikonal: Literal["analytic", "finite_difference"] = "analytic"
-    fd_eps: float = 1e-3  # finite-difference step in normalised units
     color_loss_in_mask_only: bool = False  # real data: the background is not part of the model
     cos_anneal_iters: int = 5000  # NeuS cos-annealing from 0 to 1
     # progressive hash levels (coarse to fine, as in Neuralangelo)
@@ -296,22 +277,10 @@ class TrainConfig:
     error_refresh_every: int = 1000  # iterations between refreshes of a share of the error maps
     error_refresh_images: int = 0  # images refreshed each time, 0 = all
     error_floor: float = 1e-3  # added to the error map so the PDF covers every pixel
-    # ours, "image" in the paper's preset: "box" puts the error map on each image's grown silhouette box,
-    # error_box_blocks x error_box_blocks blocks (train.samplers.BoxErrorPixelSampler), instead of N x N
-    # pixel blocks over the whole image
-    error_map: Literal["image", "box"] = "image"
-    error_box_blocks: int = 8
     # ours, 0 in the paper's preset: rays per image drawn uniformly inside the silhouette's box (grown
     # by box_margin times its size); the rest of the uniform rays still cover the whole frame
     box_rays: int = 0
     box_margin: float = 0.1
-    # ours, 0 in the paper's preset: the share of each step's images drawn by their configuration's
-    # running mask error (train.samplers.ConfigErrorSampler), with that mean's weight for a new image
-    config_error_share: float = 0.0
-    config_error_rate: float = 0.1
-    # ours, 0 in the paper's preset: Gaussian noise on each image's cable lengths, this std times each
-    # cable's range, a new draw every step (Trainer.jittered_cables)
-    cable_jitter: float = 0.0
     # TRBST's released trainer (train.py): uniform rays from the image's centre half in the first
     # iterations (0: never), and Adam's second-moment decay (ours 0.99, PyTorch's and theirs 0.999)
     center_crop_iters: int = 0
@@ -329,14 +298,14 @@ class TrainConfig:
         _check("train.", self, {
             **{k: (_at_least(1), "an integer >= 1") for k in (
                 "iters", "rays_per_image", "images_per_iter", "error_downsample", "error_refresh_every",
-                "error_box_blocks", "validate_every", "validation_images",
+                "validate_every", "validation_images",
                 "log_every", "checkpoint_every", "level_every", "start_levels")},
             **{k: (_at_least(0), "an integer >= 0") for k in (
                 "warmup_iters", "cos_anneal_iters", "coarse_iters", "error_refresh_images", "seed",
                 "threads", "plateau_patience", "early_stop_patience")},
-            **{k: (_positive, "a number > 0") for k in ("lr", "lr_mlp", "fd_eps")},
+            **{k: (_positive, "a number > 0") for k in ("lr", "lr_mlp")},
             **{k: (_non_negative, "a number >= 0") for k in (
-                "w_color", "w_eikonal", "w_mask", "w_mask_sdf", "error_floor", "cable_jitter")},
+                "w_color", "w_eikonal", "w_mask", "error_floor")},
             "lr_final_ratio": (lambda v: isinstance(v, int | float) and 0 <= v <= 1, "a number in [0, 1]"),
             "n_error_rays": (lambda v: isinstance(v, int) and 0 <= v <= self.rays_per_image,
                              f"an integer in 0..rays_per_image ({self.rays_per_image})"),
@@ -344,8 +313,6 @@ class TrainConfig:
                          f"an integer in 0..rays_per_image - n_error_rays "
                          f"({self.rays_per_image - self.n_error_rays})"),
             "box_margin": (_non_negative, "a number >= 0"),
-            "config_error_share": (lambda v: _non_negative(v) and v <= 1, "a number in [0, 1]"),
-            "config_error_rate": (lambda v: _positive(v) and v <= 1, "a number in (0, 1]"),
             "center_crop_iters": (_at_least(0), "an integer >= 0"),
             "plateau_factor": (lambda v: isinstance(v, int | float) and 0 < v < 1, "a number in (0, 1)"),
             "validation_resolution": (_at_least(8), "an integer >= 8"),
@@ -368,8 +335,6 @@ class Config:
 
     def __post_init__(self) -> None:
         _check("", self, {})
-        if self.method == "trbst" and self.train.w_mask_sdf > 0:
-            raise ValueError("train.w_mask_sdf: needs an SDF; method trbst has an occupancy field, use 0")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -408,12 +373,41 @@ class Config:
         return cls.from_dict(data, source=str(path))
 
 
+# Options that were measured, did not pay and were deleted (their history: git and docs/results/
+# precision.md): (class, field) -> the value that meant "off". A saved config that holds one at that
+# value still loads (the field is dropped); one that used it cannot be rebuilt by this version.
+REMOVED: dict[tuple[str, str], Any] = {
+    ("FieldConfig", "kinematic_init"): "torch",
+    ("FieldConfig", "deformation"): False,
+    ("FieldConfig", "deform_width"): None,
+    ("FieldConfig", "deform_depth"): None,
+    ("FieldConfig", "deform_frequencies"): None,
+    ("TrainConfig", "mask_loss_pass_through"): False,
+    ("TrainConfig", "w_mask_sdf"): 0.0,
+    ("TrainConfig", "eikonal"): "analytic",
+    ("TrainConfig", "fd_eps"): None,
+    ("TrainConfig", "error_map"): "image",
+    ("TrainConfig", "error_box_blocks"): None,
+    ("TrainConfig", "config_error_share"): 0.0,
+    ("TrainConfig", "config_error_rate"): None,
+    ("TrainConfig", "cable_jitter"): 0.0,
+}  # None: a parameter of a removed option, any value loads
+
+
 def _from_dict(cls: type, data: dict[str, Any], source: str) -> Any:
     if not isinstance(data, dict):
         raise ValueError(f"{source}: expected an object for {cls.__name__}")
     kwargs = {}
     fields = {f.name: f for f in dataclasses.fields(cls)}
     for key, value in data.items():
+        if (cls.__name__, key) in REMOVED and key not in fields:
+            off = REMOVED[(cls.__name__, key)]
+            if off is None or value == off:
+                continue
+            raise ValueError(
+                f"{source}: {key} = {value!r}: this option was removed (measured no gain, "
+                f"docs/results/precision.md); a run that used it needs the version that made it"
+            )
         if key not in fields:
             raise ValueError(f"{source}: unknown field {key!r} in {cls.__name__}")
         default = (

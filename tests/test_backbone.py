@@ -193,8 +193,6 @@ def test_a_backbone_models_sdf_has_a_gradient_in_the_cable_lengths():
 
 
 def test_backbone_config_errors_name_the_field():
-    with pytest.raises(ValueError, match="field.deformation and field.backbone"):
-        FieldConfig(deformation=True, backbone=True)
     with pytest.raises(ValueError, match="field.backbone_segments"):
         FieldConfig(backbone=True, backbone_segments=0)
     assert FieldConfig(backbone=True, kinematic_concat=False).backbone

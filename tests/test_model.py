@@ -331,48 +331,30 @@ def test_loading_a_model_file_runs_no_code(tmp_path, monkeypatch):
     assert not (tmp_path / "softnerf-pwned").exists()
 
 
-def test_deformation_starts_as_the_identity_and_moves_the_canonical_body():
-    cfg = tiny()
-    cfg.field.deformation = True
-    torch.manual_seed(0)
-    warped = SelfModel.create(cfg, BOX, RANGE, device="cpu")
-    torch.manual_seed(0)
-    plain_cfg = tiny()
-    plain = SelfModel.create(plain_cfg, BOX, RANGE, device="cpu")
-    field = warped.net.field
-    x = torch.rand(200, 3) * 2 - 1
-    cables = torch.rand(200, RANGE.shape[0]) * 2 - 1
-    f_k = field.kinematic_features(cables)  # F_k, then the normalised cables the warp reads
-    assert f_k.shape == (200, cfg.field.kinematic_features + RANGE.shape[0])
-    assert torch.equal(f_k[:, cfg.field.kinematic_features :], cables)
-    # a zero last layer: x_c = x, so the field is its sphere initialisation, for every cable setting
-    assert torch.count_nonzero(field.deformation(x, cables)) == 0
-    center = BOX.mean(axis=0)
-    scale = (BOX[1] - BOX[0]).max() / 2
-    r = cfg.field.init_radius * scale
-    assert (
-        warped.sdf(center[None], RANGE.mean(axis=1))[0]
-        < 0
-        < warped.sdf((center + [0, 0, 1.3 * r])[None], RANGE.mean(axis=1))[0]
-    )
-    # a constant warp Delta = -t (the last layer's bias) moves the body by +t: SDF(x) = SDF_0(x - t)
-    t = torch.tensor([0.2, -0.1, 0.05])
-    with torch.no_grad():
-        field.deformation.mlp[-1].bias.copy_(-t)
-    shifted = field.sdf(x + t, f_k)
-    with torch.no_grad():
-        field.deformation.mlp[-1].bias.zero_()
-    assert torch.allclose(shifted, field.sdf(x, f_k), atol=1e-5)
-    assert plain.net.field.deformation is None
-
-
-def test_deformation_only_field_needs_the_warp():
+def test_a_field_that_would_not_see_the_cables_is_refused():
     from softnerf.config import FieldConfig
 
     with pytest.raises(ValueError, match="field.kinematic_concat"):
         FieldConfig(kinematic_concat=False)
-    field_cfg = FieldConfig(deformation=True, kinematic_concat=False)
-    assert field_cfg.kinematic_concat is False
+    assert FieldConfig(backbone=True, kinematic_concat=False).kinematic_concat is False
+
+
+def test_configs_with_removed_options_load_when_off_and_are_refused_when_used():
+    """Old run folders and the shipped model hold the deleted options at their off values: they load.
+    A config that used one cannot be rebuilt faithfully, and says so naming the option."""
+    from softnerf.config import Config
+
+    data = tiny().to_dict()
+    data["field"].update(deformation=False, deform_width=64, kinematic_init="torch")
+    data["train"].update(cable_jitter=0.0, config_error_share=0.0, config_error_rate=0.1, error_map="image")
+    assert Config.from_dict(data, source="old.json").to_dict() == tiny().to_dict()
+    data["train"]["cable_jitter"] = 0.05
+    with pytest.raises(ValueError, match="old.json: cable_jitter = 0.05: this option was removed"):
+        Config.from_dict(data, source="old.json")
+    data["train"]["cable_jitter"] = 0.0
+    data["train"]["no_such_option"] = 1
+    with pytest.raises(ValueError, match="unknown field 'no_such_option'"):
+        Config.from_dict(data, source="old.json")
 
 
 @pytest.mark.parametrize(
@@ -380,12 +362,10 @@ def test_deformation_only_field_needs_the_warp():
     [
         {},
         {"include_xyz": False},
-        {"deformation": True},
-        {"deformation": True, "kinematic_concat": False},
         {"backbone": True},
         {"backbone": True, "kinematic_concat": False},
     ],
-    ids=["paper", "no-xyz", "deformation", "warp-only", "backbone", "backbone-only"],
+    ids=["paper", "no-xyz", "backbone", "backbone-only"],
 )
 def test_inference_query_equals_the_training_graph(changes, monkeypatch):
     """The no-autograd path (blocks of rows, the decoder's first layer in parts, a shared F_k computed

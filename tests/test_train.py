@@ -6,7 +6,6 @@ import math
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 from softnerf.config import Config, tiny
 from softnerf.data import load_dataset, simulate_dataset
@@ -172,61 +171,6 @@ def test_cli_exposes_the_config_tree_and_a_saved_config_reproduces_the_run(tiny_
     assert not (tmp_path / "c").exists()
 
 
-def test_mask_loss_pass_through_pulls_in_a_robot_pixel_rendered_empty():
-    from softnerf.model.losses import mask_loss
-
-    acc = torch.tensor([0.0, 0.5, 1.0], requires_grad=True)  # a missing tip pixel, an edge, a full one
-    gt = torch.tensor([1.0, 1.0, 0.0])
-    mask_loss(acc, gt).backward()
-    assert acc.grad[0] == 0.0  # the plain clamp: no gradient where the model renders nothing
-    plain = mask_loss(acc, gt).item()
-    acc.grad = None
-    through = mask_loss(acc, gt, pass_through=True)
-    assert through.item() == pytest.approx(plain)  # the same value
-    through.backward()
-    # d BCE / d p = -y / p + (1 - y) / (1 - p), averaged over 3 pixels, at the clamped p
-    eps = 1e-3
-    expected = torch.tensor([-1 / eps, -1 / 0.5, 1 / eps]) / 3
-    assert torch.allclose(acc.grad, expected, rtol=1e-4)
-
-
-def test_silhouette_sdf_loss_pulls_a_sphere_towards_a_robot_pixel_it_misses():
-    from softnerf.model.losses import silhouette_sdf_loss
-
-    t = torch.linspace(-1.0, 1.0, 201)  # samples 0.01 apart along x: the smallest SDF is at t = 0
-    alpha = 100.0
-
-    def rays_at(heights):  # rays along x at these heights y, and the sphere |x - c| - 0.3 along them
-        centre = torch.zeros(3, requires_grad=True)
-        h = torch.tensor(heights)
-        pts = torch.stack([t.expand(len(h), -1), h[:, None].expand(-1, 201), torch.zeros(len(h), 201)], -1)
-        return centre, (pts - centre).norm(dim=-1) - 0.3
-
-    # a robot pixel missed by 0.2, one hit (explained: no loss), background missed by 0.5 (explained),
-    # and background hit at y = -0.1 (d = -0.2: the body must leave the ray)
-    _, sdf = rays_at([0.5, 0.1, 0.8, -0.1])
-    loss = silhouette_sdf_loss(sdf, torch.ones(4, 201), torch.tensor([1.0, 1.0, 0.0, 0.0]), alpha)
-    # BCE(sigmoid(-alpha d), y) / alpha = softplus(alpha d) / alpha for y = 1, softplus(-alpha d) for y = 0
-    expected = (F.softplus(torch.tensor(alpha * 0.2)) + F.softplus(torch.tensor(alpha * 0.2))) / alpha / 4
-    assert loss.item() == pytest.approx(expected.item(), rel=1e-5)
-    # a robot pixel missed by 0.2 or by 0.6: the same pull of ~1 on the centre towards the ray (+y), where
-    # the opacity of Eq. 8 (sigmoid(-inv_s d)) and its gradient are already ~0
-    for height in (0.5, 0.9):
-        centre, sdf = rays_at([height])
-        loss = silhouette_sdf_loss(sdf, torch.ones(1, 201), torch.ones(1), alpha)
-        assert loss.item() == pytest.approx(height - 0.3, rel=1e-4)
-        loss.backward()
-        torch.testing.assert_close(centre.grad, torch.tensor([0.0, -1.0, 0.0]), atol=1e-4, rtol=0)
-    # an explained robot pixel costs nothing and pulls nothing
-    centre, sdf = rays_at([0.1])
-    loss = silhouette_sdf_loss(sdf, torch.ones(1, 201), torch.ones(1), alpha)
-    loss.backward()
-    assert loss.item() == 0.0 and not centre.grad.abs().any()
-    # samples outside the scene box are not counted
-    _, sdf = rays_at([0.5])
-    assert silhouette_sdf_loss(sdf, torch.zeros(1, 201), torch.ones(1), alpha).item() == 0.0
-
-
 def test_silhouette_box_sampler_draws_inside_the_grown_box_only():
     from softnerf.train.samplers import SilhouetteBoxSampler
 
@@ -260,124 +204,6 @@ def test_box_rays_leave_uniform_rays_over_the_whole_frame(tiny_data):
     with pytest.raises(ValueError, match="train.box_rays"):
         cfg.train.box_rays = cfg.train.rays_per_image
         cfg.train.__post_init__()
-
-
-def test_config_error_sampler_draws_configurations_by_their_running_error():
-    from softnerf.train.samplers import ConfigErrorSampler
-
-    configs = torch.tensor([7, 7, 7, 3, 3, 9])  # three configurations, 3 / 2 / 1 images
-    sampler = ConfigErrorSampler(configs, rate=0.5)
-    assert torch.equal(sampler.config_ids, torch.tensor([3, 7, 9]))
-    # one step: image 0 (config 7) rays all wrong, image 3 (config 3) half, image 5 (config 9) right
-    sampler.update(torch.tensor([0, 0, 3, 3, 5, 5]), torch.tensor([1.0, 1.0, 0.0, 1.0, 0.0, 0.0]))
-    torch.testing.assert_close(sampler.error, torch.tensor([0.75, 1.0, 0.5]))  # 1 + 0.5 * (err - 1)
-    sampler.update(torch.tensor([5, 5]), torch.tensor([0.0, 0.0]))
-    torch.testing.assert_close(sampler.error[2], torch.tensor(0.25))
-    # draws: configurations in proportion 0.75 : 1 : 0.25, each of a configuration's images alike
-    ids = sampler.sample(20_000, torch.Generator().manual_seed(0))
-    per_config = torch.bincount(sampler.config_of_image[ids], minlength=3).float() / len(ids)
-    torch.testing.assert_close(per_config, torch.tensor([0.375, 0.5, 0.125]), atol=0.015, rtol=0)
-    per_image = torch.bincount(ids, minlength=6).float()
-    share = per_image[:3] / per_image[:3].sum()
-    torch.testing.assert_close(share, torch.full((3,), 1 / 3), atol=0.02, rtol=0)
-
-
-def test_config_error_share_draws_part_of_each_step_by_error_and_resumes_it(tiny_data):
-    cfg = _cfg(iters=4)
-    cfg.train.images_per_iter = 4
-    cfg.train.config_error_share = 0.5
-    trainer = Trainer(cfg, load_dataset(tiny_data), device="cpu", progress=False)
-    drawn = []
-    orig = trainer.config_sampler.sample
-    trainer.config_sampler.sample = lambda n, g: drawn.append(n) or orig(n, g)
-    trainer.train()
-    assert drawn == [2] * 4
-    assert (trainer.config_sampler.error < 1).any()  # the steps were folded in
-    state = trainer.state()
-    fresh = Trainer(cfg, load_dataset(tiny_data), device="cpu", progress=False)
-    fresh.load_state(state)
-    torch.testing.assert_close(fresh.config_sampler.error, trainer.config_sampler.error)
-    with pytest.raises(ValueError, match="train.config_error_share"):
-        cfg.train.config_error_share = 1.5
-        cfg.train.__post_init__()
-
-
-def test_box_error_map_splits_the_silhouette_box_into_blocks():
-    from softnerf.train.samplers import BoxErrorPixelSampler
-
-    # one 12 x 16 image whose box is columns 2..9, rows 1..8 (exclusive 10, 9): 4 x 4 blocks of 2 x 2
-    boxes = torch.tensor([[2, 1, 10, 9]])
-    sampler = BoxErrorPixelSampler(boxes, height=12, width=16, blocks=4)
-    assert sampler.col_edges[0].tolist() == [2, 4, 6, 8, 10] and sampler.row_edges[0].tolist() == [
-        1,
-        3,
-        5,
-        7,
-        9,
-    ]
-    mask = torch.zeros(12, 16, dtype=torch.uint8)
-    mask[1:3, 2:4] = 1  # the first block full
-    mask[3, 4] = 1  # a quarter of block (1, 1)
-    mask[0, :] = 1  # outside the box: not counted
-    down = sampler.downsample_mask(mask)
-    expected = torch.zeros(4, 4)
-    expected[0, 0], expected[1, 1] = 1.0, 0.25
-    torch.testing.assert_close(down, expected)
-    # block centres, in the ray generator's convention (pixel k's centre is k + 0.5): block (0, 0) covers
-    # columns 2-3 and rows 1-2, so its centre is at (3, 2), i.e. coordinates (2.5, 1.5)
-    pix = sampler.block_pixels(0)
-    assert pix.shape == (16, 2) and pix[0].tolist() == [2.5, 1.5] and pix[-1].tolist() == [8.5, 7.5]
-    # draws stay inside the box and follow the map: block (2, 3) holds almost all of the error
-    sampler.update(0, torch.zeros(16), torch.zeros(4, 4), iteration=0)
-    sampler.error_maps[0, 2, 3] = 1.0
-    idx = sampler.sample(torch.zeros(4, dtype=torch.long), 500, torch.Generator().manual_seed(0))
-    cols, rows = idx[:, 1], idx[:, 2]
-    assert cols.min() >= 2 and cols.max() <= 9 and rows.min() >= 1 and rows.max() <= 8
-    in_block = ((cols >= 8) & (cols < 10) & (rows >= 5) & (rows < 7)).float().mean()
-    assert in_block > 0.95  # 1 against 15 x 1e-3 (the floor)
-    # a box narrower than the blocks: empty blocks have no area and are never drawn
-    narrow = BoxErrorPixelSampler(torch.tensor([[5, 5, 7, 6]]), height=12, width=16, blocks=4)
-    idx = narrow.sample(torch.zeros(1, dtype=torch.long), 200, torch.Generator().manual_seed(1))
-    assert set(idx[:, 1].tolist()) <= {5, 6} and set(idx[:, 2].tolist()) == {5}
-
-
-def test_training_with_the_box_error_map(tiny_data):
-    cfg = _cfg(iters=4)
-    cfg.train.coarse_iters = 2
-    cfg.train.error_map = "box"
-    cfg.train.error_box_blocks = 5
-    trainer = Trainer(cfg, load_dataset(tiny_data), device="cpu", progress=False)
-    assert trainer.box_sampler is None  # box_rays 0: the boxes serve the error map only
-    trainer.train()
-    sampler = trainer.error_sampler
-    assert sampler.error_maps.shape[1:] == (5, 5) and sampler.ready
-    refreshed = sampler.updated_at >= 0
-    assert (sampler.error_maps[refreshed] <= 1).all() and not torch.equal(
-        sampler.error_maps[refreshed], torch.ones_like(sampler.error_maps[refreshed])
-    )
-
-
-def test_the_sdf_silhouette_loss_is_refused_for_an_occupancy_method():
-    from softnerf.config import Config, TrainConfig
-
-    with pytest.raises(ValueError, match="train.w_mask_sdf"):
-        Config(method="trbst", train=TrainConfig(w_mask_sdf=0.1))
-
-
-def test_cable_jitter_moves_each_image_by_one_draw(tiny_data):
-    cfg = _cfg(iters=1)
-    trainer = Trainer(cfg, load_dataset(tiny_data), device="cpu", progress=False)
-    img = torch.tensor([0, 0, 3, 3, 3, 0])
-    torch.testing.assert_close(trainer.jittered_cables(img), trainer.data.cable_lengths[img])  # off
-    trainer.tcfg.cable_jitter = 0.05
-    cables = trainer.jittered_cables(img)
-    offset = (cables - trainer.data.cable_lengths[img]) / trainer.cable_span
-    assert torch.equal(offset[0], offset[1]) and torch.equal(offset[0], offset[5])  # one draw per image
-    assert torch.equal(offset[2], offset[4]) and not torch.equal(offset[0], offset[2])
-    # the draws' spread is the asked share of the range (one draw per image and cable)
-    ids = torch.arange(len(trainer.data))
-    share = (trainer.jittered_cables(ids) - trainer.data.cable_lengths[ids]) / trainer.cable_span
-    assert 0.035 < float(share.std()) < 0.065
 
 
 def test_plateau_schedule_cuts_the_rate_as_pytorchs_reduce_on_plateau():

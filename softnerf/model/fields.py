@@ -15,7 +15,7 @@ from torch import nn
 from softnerf.config import FieldConfig
 from softnerf.model.activations import Softplus
 from softnerf.model.backbone import BackboneWarp
-from softnerf.model.encoders import PositionalEncoding, make_hash_grid
+from softnerf.model.encoders import make_hash_grid
 
 INFERENCE_ROWS = 16384  # points per block of a query without autograd (its activations fit in cache)
 
@@ -72,33 +72,13 @@ def _mlp(dims: list[int], activation: type[nn.Module] = nn.ReLU) -> nn.Sequentia
     return nn.Sequential(*layers)
 
 
-class DeformationField(nn.Module):
-    """Delta(x, A): the offset that takes an observed point into the canonical body, x_c = x + Delta.
-    A small MLP on gamma(x) (a low-frequency positional encoding: a bend is smooth in space) and the
-    normalised cable lengths A themselves (the MLP is its own cable encoder). Its last layer starts at
-    zero, so training starts from the identity warp."""
-
-    def __init__(self, num_cables: int, width: int, depth: int, n_frequencies: int):
-        super().__init__()
-        self.encoding = PositionalEncoding(3, n_frequencies)
-        dims = [self.encoding.output_dim + num_cables] + [width] * (depth - 1) + [3]
-        self.mlp = _mlp(dims, activation=lambda: nn.Softplus(beta=100))
-        _he_init(self.mlp)
-        nn.init.zeros_(self.mlp[-1].weight)
-        nn.init.zeros_(self.mlp[-1].bias)
-
-    def forward(self, x: torch.Tensor, cables_normalized: torch.Tensor) -> torch.Tensor:
-        return self.mlp(torch.cat([self.encoding(x), cables_normalized], dim=-1))
-
-
 class KinematicSDFField(nn.Module):
     """SoftNeRF's field. F_k = K_phi(A) (kinematic encoder), (s, h) = D_tau(F_g(x), F_k) (Eq. 4),
     c = D_gamma(p, v, h) (Eq. 5), and the NeuS sharpness s of Phi_s (Eq. 6).
 
-    With `cfg.deformation`, the grid and the decoder see the canonical point x_c = x + Delta(x, F_k)
-    instead of x; with `cfg.backbone`, the point unbent along the cables' centre line
-    (model.backbone). With `cfg.kinematic_concat` off the decoder no longer sees F_k: the cables then
-    act only through the warp."""
+    With `cfg.backbone`, the grid and the decoder see the point unbent along the cables' centre line
+    (model.backbone) instead of x. With `cfg.kinematic_concat` off the decoder no longer sees F_k: the
+    cables then act only through the warp."""
 
     def __init__(self, cfg: FieldConfig, num_cables: int):
         super().__init__()
@@ -106,13 +86,6 @@ class KinematicSDFField(nn.Module):
         self.hash_grid = make_hash_grid(cfg.hash_grid)
         k_dims = [num_cables] + [cfg.kinematic_width] * (cfg.kinematic_depth - 1) + [cfg.kinematic_features]
         self.kinematic_encoder = _mlp(k_dims)
-        if cfg.kinematic_init == "he":
-            _he_init(self.kinematic_encoder)
-        self.deformation = None
-        if cfg.deformation:
-            self.deformation = DeformationField(
-                num_cables, cfg.deform_width, cfg.deform_depth, cfg.deform_frequencies
-            )
         self.backbone = None
         if cfg.backbone:
             width, depth, segments = cfg.backbone_width, cfg.backbone_depth, cfg.backbone_segments
@@ -174,12 +147,10 @@ class KinematicSDFField(nn.Module):
 
     def kinematic_features(self, cables_normalized: torch.Tensor) -> torch.Tensor:
         """(B, C) normalised cable lengths -> F_k: (B, K); with a warp, F_k followed by what the warp
-        reads: the normalised lengths (deformation field, (B, K + C)) or the backbone's arcs (backbone,
-        (B, K + S * 15), computed once per cable setting rather than per point)."""
+        reads: the backbone's arcs ((B, K + S * 15), computed once per cable setting rather than per
+        point)."""
         f_k = self.kinematic_encoder(cables_normalized)
-        if self.deformation is not None:
-            f_k = torch.cat([f_k, cables_normalized], dim=-1)
-        elif self.backbone is not None:
+        if self.backbone is not None:
             if cables_normalized.requires_grad:  # a plan's gradient w.r.t. each row (unique has none)
                 arcs = self.backbone.kinematics(cables_normalized)
             else:  # training: a batch's rays share a few settings
@@ -191,8 +162,6 @@ class KinematicSDFField(nn.Module):
     def warp(self, x: torch.Tensor, f_k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The canonical point of x (the point itself without a warp) and F_k without the warp's part."""
         n_kin = self.cfg.kinematic_features
-        if self.deformation is not None:
-            return x + self.deformation(x, f_k[:, n_kin:].expand(x.shape[0], -1)), f_k[:, :n_kin]
         if self.backbone is not None:
             return self.backbone(x, f_k[:, n_kin:]), f_k[:, :n_kin]
         return x, f_k

@@ -4,11 +4,8 @@ Schedule (all in `TrainConfig`):
 - iterations < coarse_iters: pixels drawn uniformly (the coarse phase of Sec. II-C);
 - at coarse_iters, and every `error_refresh_every` iterations after it, the `error_refresh_images` error
   maps refreshed longest ago (never-rendered first; 0 = all of them) are rendered at 1/N resolution
-  (error_downsample = N; with `error_map` "box", ours, on error_box_blocks^2 blocks of each image's grown
-  silhouette box instead); a map not rendered yet is uniform. Each image's rays are `n_error_rays`
+  (error_downsample = N); a map not rendered yet is uniform. Each image's rays are `n_error_rays`
   drawn from its error-map PDF plus `rays_per_image - n_error_rays` drawn uniformly (64 + 192 in the paper);
-- `config_error_share` of each step's images (ours; 0 in the paper) are drawn by their configuration's
-  running mask error (`ConfigErrorSampler`), the rest uniformly;
 - hash levels switched on coarse to fine: start_levels, one more every level_every iterations;
 - Adam, linear warm-up then cosine decay of the learning rates (or, with `lr_schedule` "plateau", a
   constant rate cut tenfold whenever a validation loss stalls: `PlateauSchedule`); NeuS cos-annealing
@@ -55,8 +52,6 @@ from softnerf.model.methods import RayOptions
 from softnerf.model.selfmodel import SelfModel
 from softnerf.render.rays import pixel_rays
 from softnerf.train.samplers import (
-    BoxErrorPixelSampler,
-    ConfigErrorSampler,
     ErrorGuidedPixelSampler,
     SilhouetteBoxSampler,
     UniformPixelSampler,
@@ -242,31 +237,15 @@ class Trainer:
             )
         self.model = model
         self.net = model.net.to(self.device)
-        span = np.asarray(model.cable_length_range, dtype=np.float64)
-        self.cable_span = torch.tensor(span[:, 1] - span[:, 0], dtype=torch.float32)
         if fresh:
             self.init_background()
             self.init_backbone(dataset.root)
         self.generator = torch.Generator().manual_seed(self.tcfg.seed)
         self.uniform = UniformPixelSampler(self.data.height, self.data.width)
         t = self.tcfg
-        boxes = (
-            SilhouetteBoxSampler(self.data.mask, t.box_margin) if t.box_rays or t.error_map == "box" else None
-        )
-        self.box_sampler = boxes if t.box_rays else None
-        self.error_sampler = (
-            BoxErrorPixelSampler(
-                boxes.boxes, self.data.height, self.data.width, t.error_box_blocks, t.error_floor
-            )
-            if t.error_map == "box"
-            else ErrorGuidedPixelSampler(
-                len(self.data), self.data.height, self.data.width, t.error_downsample, t.error_floor
-            )
-        )
-        self.config_sampler = (
-            ConfigErrorSampler(self.data.configs, self.tcfg.config_error_rate)
-            if self.tcfg.config_error_share > 0
-            else None
+        self.box_sampler = SilhouetteBoxSampler(self.data.mask, t.box_margin) if t.box_rays else None
+        self.error_sampler = ErrorGuidedPixelSampler(
+            len(self.data), self.data.height, self.data.width, t.error_downsample, t.error_floor
         )
         named = list(self.net.named_parameters())
         grid_params = [p for n, p in named if "hash_grid" in n]
@@ -357,11 +336,7 @@ class Trainer:
     # -- the training step -----------------------------------------------------------------------
     def sample_batch(self, it: int) -> dict[str, torch.Tensor]:
         t = self.tcfg
-        n_chosen = math.floor(t.config_error_share * t.images_per_iter + 0.5) if self.config_sampler else 0
-        n_uniform_images = t.images_per_iter - n_chosen
-        image_ids = torch.randint(0, len(self.data), (n_uniform_images,), generator=self.generator)
-        if n_chosen:
-            image_ids = torch.cat([self.config_sampler.sample(n_chosen, self.generator), image_ids])
+        image_ids = torch.randint(0, len(self.data), (t.images_per_iter,), generator=self.generator)
         parts, n_uniform = [], t.rays_per_image
         if self.use_error_guide(it):
             parts.append(self.error_sampler.sample(image_ids, t.n_error_rays, self.generator))
@@ -382,20 +357,9 @@ class Trainer:
             "rays_d": rays_d.to(dev),
             "rgb": (self.data.rgb[img, row, col].float() / 255.0).to(dev),
             "mask": self.data.mask[img, row, col].float().to(dev),
-            "cables": self.jittered_cables(img).to(dev),
+            "cables": self.data.cable_lengths[img].to(dev),
             "image": img,  # on the host: which image each ray is from
         }
-
-    def jittered_cables(self, img: torch.Tensor) -> torch.Tensor:
-        """The cable lengths of each ray's image; with `train.cable_jitter`, plus one Gaussian draw per
-        image and step of that standard deviation times each cable's range (ours, 0 in the paper): the
-        shape is then asked to vary smoothly between the training settings."""
-        cables = self.data.cable_lengths[img]
-        if self.tcfg.cable_jitter <= 0:
-            return cables
-        images, inverse = torch.unique(img, return_inverse=True)
-        noise = torch.randn(len(images), cables.shape[1], generator=self.generator)
-        return cables + noise[inverse] * self.tcfg.cable_jitter * self.cable_span
 
     def step(self) -> StepStats:
         it, t = self.iteration, self.tcfg
@@ -408,7 +372,7 @@ class Trainer:
 
         batch = self.sample_batch(it)
         f_k = self.net.kinematic_features(batch["cables"])  # F_k(A), one per ray
-        options = RayOptions(min(1.0, it / max(1, t.cos_anneal_iters)), t.eikonal, t.fd_eps)
+        options = RayOptions(min(1.0, it / max(1, t.cos_anneal_iters)))
         out = self.net.render_rays(batch["rays_o"], batch["rays_d"], f_k, training=True, options=options)
         if not bool(torch.isfinite(out.mask).all()):
             where = f"; {self.out / 'checkpoints' / 'last.pt'} is from before it" if self.out else ""
@@ -424,8 +388,6 @@ class Trainer:
         self.iteration += 1
         with torch.no_grad():
             ray_error = (out.mask.clamp(0, 1) - batch["mask"]).abs()
-            if self.config_sampler is not None:
-                self.config_sampler.update(batch["image"], ray_error)
             term = {k: float(terms[k][1]) if k in terms else 0.0 for k in ("color", "eikonal", "mask")}
             return StepStats(
                 loss=float(loss), **term, psnr=psnr(out.rgb.clamp(0, 1), batch["rgb"]),
@@ -527,7 +489,6 @@ class Trainer:
             "generator": self.generator.get_state(),
             "torch_rng": torch.get_rng_state(),
             "error_sampler": self.error_sampler.state_dict(),
-            **({"config_sampler": self.config_sampler.state_dict()} if self.config_sampler else {}),
             **({"plateau": self.plateau.state_dict()} if self.plateau else {}),
             **({"early_stop": self.early_stop.state_dict()} if self.early_stop else {}),
             "validations": list(self.validations),
@@ -563,8 +524,6 @@ class Trainer:
         self.generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
         self.error_sampler.load_state_dict(state["error_sampler"])
-        if self.config_sampler is not None and "config_sampler" in state:
-            self.config_sampler.load_state_dict(state["config_sampler"])
         if self.plateau is not None and "plateau" in state:
             self.plateau.load_state_dict(state["plateau"])
         if self.early_stop is not None and "early_stop" in state:

@@ -27,12 +27,9 @@ Losses = dict[str, tuple[float, torch.Tensor]]
 
 @dataclass(frozen=True)
 class RayOptions:
-    """How a training render is taken: NeuS's cos-annealing ratio (0 -> 1 early in training) and the
-    SDF gradient, analytic (double backward) or by central finite differences of step `fd_eps`."""
+    """How a training render is taken: NeuS's cos-annealing ratio (0 -> 1 early in training)."""
 
     cos_anneal_ratio: float = 1.0
-    gradient: str = "analytic"
-    fd_eps: float = 1e-3
 
 
 class SelfModelNet(nn.Module):

@@ -11,7 +11,7 @@ from torch import Tensor, nn
 
 from softnerf.config import RenderConfig, TrainConfig
 from softnerf.model.fields import KinematicSDFField
-from softnerf.model.losses import color_loss, eikonal_loss, mask_loss, silhouette_sdf_loss
+from softnerf.model.losses import color_loss, eikonal_loss, mask_loss
 from softnerf.model.methods.base import Losses, RayOptions, SelfModelNet
 from softnerf.render.neus import (
     RenderOutput,
@@ -67,25 +67,15 @@ class SoftNeRF(SelfModelNet):
         field = self.field
         z = sample_along_rays(lambda x, idx: field.sdf(x, f_k[idx]), o, rays_d, near, far, rcfg, training)
         create_graph = training and torch.is_grad_enabled()
-        fd_eps = opt.fd_eps
 
         def sdf_color(x: torch.Tensor, dirs: torch.Tensor, idx: torch.Tensor):
             fk = f_k[idx]
-            if opt.gradient == "finite_difference":
+            with torch.enable_grad():  # the SDF's gradient, analytic (double backward for the Eikonal term)
+                x = x if x.requires_grad else x.detach().requires_grad_(True)
                 sdf, h = field.sdf_and_features(x, fk)
-                offsets = torch.eye(3, device=x.device, dtype=x.dtype) * fd_eps
-                grads = [
-                    (field.sdf(x + offsets[i], fk) - field.sdf(x - offsets[i], fk)) / (2 * fd_eps)
-                    for i in range(3)
-                ]
-                grad = torch.stack(grads, dim=-1)
-            else:
-                with torch.enable_grad():
-                    x = x if x.requires_grad else x.detach().requires_grad_(True)
-                    sdf, h = field.sdf_and_features(x, fk)
-                    (grad,) = torch.autograd.grad(sdf.sum(), x, create_graph=create_graph)
-                if not create_graph:
-                    sdf, h, grad = sdf.detach(), h.detach(), grad.detach()
+                (grad,) = torch.autograd.grad(sdf.sum(), x, create_graph=create_graph)
+            if not create_graph:
+                sdf, h, grad = sdf.detach(), h.detach(), grad.detach()
             return sdf, field.color(x, dirs, h), grad
 
         return render_neus(
@@ -204,9 +194,6 @@ class SoftNeRF(SelfModelNet):
         terms = {
             "color": (train.w_color, color_loss(out.rgb, batch["rgb"], weight)),  # Eq. 3
             "eikonal": (train.w_eikonal, eikonal_loss(out.gradients, out.inside)),  # Eq. 7
-            "mask": (train.w_mask, mask_loss(out.mask, batch["mask"], train.mask_loss_pass_through)),  # Eq. 8
+            "mask": (train.w_mask, mask_loss(out.mask, batch["mask"])),  # Eq. 8
         }  # summed by the trainer: Eq. 9
-        if train.w_mask_sdf > 0 and out.sdf is not None:
-            loss = silhouette_sdf_loss(out.sdf, out.inside, batch["mask"], self.field.inv_s())
-            terms["mask_sdf"] = (train.w_mask_sdf, loss)
         return terms
