@@ -247,19 +247,7 @@ class Trainer:
         self.error_sampler = ErrorGuidedPixelSampler(
             len(self.data), self.data.height, self.data.width, t.error_downsample, t.error_floor
         )
-        named = list(self.net.named_parameters())
-        grid_params = [p for n, p in named if "hash_grid" in n]
-        variance = [p for n, p in named if n == "field.variance" and self.tcfg.lr_variance is not None]
-        own_backbone = self.tcfg.lr_backbone is not None
-        backbone = [p for n, p in named if n.startswith("field.backbone.") and own_backbone]
-        own = [*grid_params, *variance, *backbone]
-        other = [p for n, p in named if not any(p is q for q in own)]
-        groups = [{"params": other, "lr": self.tcfg.lr_mlp, "base_lr": self.tcfg.lr_mlp}]
-        if grid_params:
-            groups.append({"params": grid_params, "lr": self.tcfg.lr, "base_lr": self.tcfg.lr, "eps": 1e-15})
-        for params, lr in ((backbone, self.tcfg.lr_backbone), (variance, self.tcfg.lr_variance)):
-            if params:
-                groups.append({"params": params, "lr": lr, "base_lr": lr})
+        groups = [{**g, "lr": g["base_lr"]} for g in self.net.param_groups(self.tcfg)]  # the method's
         self.optimizer = torch.optim.Adam(groups, betas=(0.9, self.tcfg.adam_beta2))
         self.plateau = (
             PlateauSchedule(t.plateau_factor, t.plateau_patience) if t.lr_schedule == "plateau" else None

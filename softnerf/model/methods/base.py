@@ -92,6 +92,11 @@ class SelfModelNet(nn.Module):
     def initialize(self) -> None:
         """Called once on a new model, before training (e.g. a geometric initialisation)."""
 
+    def param_groups(self, train: TrainConfig) -> list[dict[str, Any]]:
+        """The optimiser's parameter groups: {"params", "base_lr" (scaled by the schedule), and any Adam
+        option}; the trainer logs the last group's rate. By default every parameter at `train.lr_mlp`."""
+        return [{"params": list(self.parameters()), "base_lr": train.lr_mlp}]
+
     has_colors = False  # whether the method has a colour decoder (`color_at`)
 
     def color_at(self, x: torch.Tensor, view_dirs: torch.Tensor, f_k: torch.Tensor) -> torch.Tensor:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -47,6 +48,22 @@ class SoftNeRF(SelfModelNet):
 
     def initialize(self) -> None:
         self.field.fit_initial_sphere(self.cfg.field.init_fit_steps)
+
+    def param_groups(self, train: TrainConfig) -> list[dict[str, Any]]:
+        """The MLPs (and background) at `lr_mlp`; the hash grid at `lr` with Adam's eps 1e-15 (Instant
+        NGP's); the backbone warp and the NeuS sharpness at their own rates where set."""
+        named = list(self.named_parameters())
+        grid = [p for n, p in named if n.startswith("field.hash_grid.")]
+        backbone = [p for n, p in named if n.startswith("field.backbone.")] if train.lr_backbone else []
+        variance = [p for n, p in named if n == "field.variance"] if train.lr_variance else []
+        own = {id(p) for p in (*grid, *backbone, *variance)}
+        groups = [{"params": [p for _, p in named if id(p) not in own], "base_lr": train.lr_mlp}]
+        if grid:
+            groups.append({"params": grid, "base_lr": train.lr, "eps": 1e-15})
+        for params, lr in ((backbone, train.lr_backbone), (variance, train.lr_variance)):
+            if params:
+                groups.append({"params": params, "base_lr": lr})
+        return groups
 
     @property
     def hash_grid(self) -> nn.Module:
