@@ -6,7 +6,6 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import errno
-import fcntl
 import json
 import math
 import os
@@ -20,6 +19,11 @@ from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Literal
+
+try:  # POSIX (Linux, macOS): the run and dataset locks; elsewhere they say so when taken
+    import fcntl
+except ImportError:  # pragma: no cover (Windows)
+    fcntl = None
 
 import numpy as np
 import torch
@@ -248,6 +252,11 @@ def hold_lock(lock_path: Path, what: str) -> Iterator[None]:
 
 
 def _take_lock(lock_path: Path, what: str) -> int:
+    if fcntl is None:
+        raise OSError(
+            f"{what}: the run and dataset locks need a POSIX system (Linux, macOS); this platform "
+            f"({sys.platform}) is not supported for training or writing datasets"
+        )
     lock_path.parent.mkdir(parents=True, exist_ok=True)
     for _ in range(100):
         fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o666)

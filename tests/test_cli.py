@@ -30,3 +30,21 @@ def test_no_progress_bars_off_a_terminal(capsys, monkeypatch):
     monkeypatch.delenv("TQDM_DISABLE")
     main(["capture-plan", "--settings", "2"])  # pytest's captured stderr is not a terminal
     assert os.environ["TQDM_DISABLE"] == "1"
+
+
+def test_the_package_imports_without_fcntl_and_locking_says_posix_only(tmp_path):
+    """Windows has no fcntl: `import softnerf` and the read-only API still work; taking a run or
+    dataset lock is one clear error naming the platform requirement."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.modules['fcntl'] = None\n"
+        "from softnerf import SelfModel\n"
+        "from softnerf.utils import hold_lock\n"
+        f"try:\n    hold_lock(__import__('pathlib').Path({str(tmp_path)!r}) / '.lock', 'run folder').__enter__()\n"
+        "except OSError as e:\n    print('refused:', e)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-1500:]
+    assert "refused:" in out.stdout and "POSIX" in out.stdout
