@@ -42,7 +42,8 @@ def test_the_package_imports_without_fcntl_and_locking_says_posix_only(tmp_path)
         "import sys; sys.modules['fcntl'] = None\n"
         "from softnerf import SelfModel\n"
         "from softnerf.utils import hold_lock\n"
-        f"try:\n    hold_lock(__import__('pathlib').Path({str(tmp_path)!r}) / '.lock', 'run folder').__enter__()\n"
+        f"try:\n    hold_lock(__import__('pathlib').Path({str(tmp_path)!r}) / '.lock', 'run')"
+        ".__enter__()\n"
         "except OSError as e:\n    print('refused:', e)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

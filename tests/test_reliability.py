@@ -641,6 +641,41 @@ def test_truncated_checkpoint_on_resume_is_one_line_offering_the_previous(mini, 
     assert resumed.meta["iterations"] == 12 and _log_iters(run) == [2, 4, 6, 8, 10, 12]
 
 
+class _Planted:
+    """A pickle payload: unpickling it calls os.system (here: touch a file)."""
+
+    def __init__(self, target: Path):
+        self.target = target
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.target}",))
+
+
+@pytest.mark.parametrize("which", ["last.pt", "prev.pt"])
+def test_a_planted_pickle_in_a_checkpoint_is_refused_and_runs_nothing(
+    mini, reference, tmp_path, capsys, which
+):
+    """--resume loads checkpoints weights-only: a checkpoint with a code-running object is one line naming
+    the file, and the object never runs (nor in prev.pt, read only for its iteration)."""
+    run = tmp_path / "run"
+    shutil.copytree(reference, run)
+    pwned = tmp_path / "pwned"
+    state = torch.load(run / "checkpoints" / which, weights_only=True)
+    state["evil"] = _Planted(pwned)
+    torch.save(state, run / "checkpoints" / which)
+    if which == "prev.pt":  # only consulted when last.pt is unreadable
+        last = run / "checkpoints" / "last.pt"
+        last.write_bytes(last.read_bytes()[:100])
+    args = ["train", "--data", str(mini), "--out", str(run), "--config", str(run / "config.json")]
+    code, err = _cli([*args, "--resume", "--no-progress"], capsys)
+    assert code == 1 and not pwned.exists()
+    line = _error_line(err, "train")
+    if which == "last.pt":
+        assert f"{run / 'checkpoints' / 'last.pt'}: holds Python objects" in line and "refused" in line
+    else:
+        assert "cannot be read" in line and "prev.pt" in line and "cannot be read either" in line
+
+
 def test_resume_refuses_another_config_naming_its_first_difference(mini, reference, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(reference, run)

@@ -29,6 +29,7 @@ import json
 import logging
 import math
 import os
+import pickle
 import re
 import shutil
 import time
@@ -501,7 +502,7 @@ class Trainer:
         atomic_write(last, lambda tmp: torch.save(state, tmp))
 
     def load_checkpoint(self, path: Path) -> None:
-        self.load_state(torch.load(path, map_location="cpu", weights_only=False))
+        self.load_state(_torch_load(path))
 
     def load_state(self, state: dict[str, Any]) -> None:
         """Continue from a `state()` (a checkpoint's contents)."""
@@ -658,21 +659,42 @@ def _remove_leftovers(out: Path) -> None:
         log.warning("%s: removed %s, left unfinished by an interrupted run", entry.parent, entry.name)
 
 
+class UnsafeCheckpoint(ValueError):
+    """A checkpoint that holds Python objects other than tensors and plain values."""
+
+
+def _torch_load(path: Path) -> Any:
+    """torch.load that runs no code: tensors, numbers, strings, lists and dicts only (a checkpoint
+    written by this trainer holds nothing else); anything else is refused, naming the file."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        if "weights_only" not in str(exc) and "Unsupported global" not in str(exc):
+            raise
+        first = next((line for line in str(exc).splitlines() if "Unsupported" in line), "").strip()
+        raise UnsafeCheckpoint(
+            f"{path}: holds Python objects, not only tensors and plain values; refused, since loading it "
+            f"could run code ({first[:160] or 'not a weights-only file'})"
+        ) from None
+
+
 def _read_checkpoint(ckpt: Path) -> dict[str, Any]:
     """A training checkpoint's contents; a ValueError naming it, and offering checkpoints/prev.pt, if it
     cannot be read (truncated, corrupt, not a checkpoint)."""
     try:
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
+        state = _torch_load(ckpt)
         if not isinstance(state, dict) or not {"model", "optimizer", "iteration"} <= set(state):
             raise ValueError("not a training checkpoint")
         return state
+    except UnsafeCheckpoint:
+        raise
     except Exception as exc:  # noqa: BLE001 - torch raises many kinds of error on a damaged file
         reason = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
     prev = ckpt.parent / "prev.pt"
     offer = f"no previous checkpoint ({prev}) to go back to; start a new run"
     if prev.is_file() and prev != ckpt:
         try:
-            it = int(torch.load(prev, map_location="cpu", weights_only=False)["iteration"])
+            it = int(_torch_load(prev)["iteration"])
             offer = f"the previous checkpoint is intact (iteration {it}): `mv {prev} {ckpt}`, then --resume"
         except Exception:  # noqa: BLE001
             offer = f"the previous checkpoint {prev} cannot be read either; start a new run"
