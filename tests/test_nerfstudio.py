@@ -192,6 +192,10 @@ def test_export_one_configuration(dataset: Path, tmp_path: Path) -> None:
     assert [p.name for p in _ns_split(meta, out, "train")] == [frames[1].image_path.name]
     assert _ns_split(meta, out, "test") == _ns_split(meta, out, "val")
     assert meta["orientation_override"] == "none"
+    # the ns-train line that reads it right: metres kept, and nerfstudio's own depth unit option
+    command = meta["nerfstudio_notes"]["train_command"]
+    assert f"--data {tmp_path / 'scene'} " in command and "--auto-scale-poses False" in command
+    assert f"--depth-unit-scale-factor {meta['depth_unit_scale_factor']:g}" in command
     for key in ("camera_model", "fl_x", "fl_y", "cx", "cy", "w", "h"):
         assert meta[key] == ds.meta[key]
     for rec, frame in zip(meta["frames"], frames):
@@ -265,7 +269,9 @@ def test_export_bad_input(dataset: Path, tmp_path: Path, capsys: pytest.CaptureF
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "transforms.json: config: no configuration 5" in err
     main(["export", "nerfstudio", "--data", str(dataset), "--config", "1", "--out", str(tmp_path / "y")])
-    assert "configuration 1" in capsys.readouterr().out and (tmp_path / "y" / "images").is_dir()
+    out = capsys.readouterr().out
+    assert "configuration 1" in out and (tmp_path / "y" / "images").is_dir()
+    assert "train it with: ns-train" in out and f"--data {tmp_path / 'y'} " in out
 
 
 def _copy_of_transforms(dataset: Path, where: Path) -> Path:

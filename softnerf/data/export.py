@@ -118,7 +118,7 @@ def export_nerfstudio(
         _check_out(out, replace)
         tmp = make_temp_dir(out)
         try:
-            _write_scene(ds, int(config), frames, tmp, eval_every)
+            _write_scene(ds, int(config), frames, tmp, eval_every, out)
             fsync_tree(tmp)
             _check_out(out, replace)
             move_into_place(tmp, out)
@@ -128,7 +128,9 @@ def export_nerfstudio(
     return out
 
 
-def _write_scene(ds: Dataset, config: int, frames: list[Frame], root: Path, eval_every: int) -> None:
+def _write_scene(
+    ds: Dataset, config: int, frames: list[Frame], root: Path, eval_every: int, final: Path
+) -> None:
     (root / "images").mkdir()
     scale = float(ds.meta.get("depth_unit_scale_factor", DEPTH_UNIT_SCALE))
     has_depth = all(f.depth_path is not None for f in frames)
@@ -189,6 +191,9 @@ def _write_scene(ds: Dataset, config: int, frames: list[Frame], root: Path, eval
                 "images": "RGBA, alpha = the robot mask: every pixel supervised, the background as empty",
                 "background": "nerfacto: --pipeline.model.background-color random (splatfacto's default)",
                 "metric_frame": "ns-train ... nerfstudio-data --center-method none --auto-scale-poses False",
+                "depth_unit": "nerfstudio reads depth_unit_scale_factor only from its option "
+                "--depth-unit-scale-factor (default 1e-3); train_command passes ours",
+                "train_command": ns_train_command(final, scale if has_depth else None),
             },
         }
     )
@@ -252,6 +257,18 @@ def _id_ranges(ids: list[int]) -> str:
     return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs)
 
 
+def ns_train_command(out: Path, depth_unit: float | None) -> str:
+    """The `ns-train` line for an export: nerfstudio's parser in our metric frame, nerfacto compositing
+    on a random background, and, with depth, nerfstudio's own depth unit option (its default, 1e-3,
+    reads millimetres; ours are 1e-4 m, so without it depths come out 10x too far)."""
+    method = "depth-nerfacto" if depth_unit is not None else "nerfacto"
+    line = (
+        f"ns-train {method} --pipeline.model.background-color random nerfstudio-data --data {out} "
+        "--center-method none --auto-scale-poses False"
+    )
+    return line + (f" --depth-unit-scale-factor {depth_unit:g}" if depth_unit is not None else "")
+
+
 def export(
     target: Annotated[Literal["nerfstudio"], tyro.conf.Positional],
     data: Path,
@@ -263,8 +280,10 @@ def export(
     """Export one configuration of a dataset for another tool.
 
     nerfstudio: the configuration's views as a static nerfstudio scene: RGBA images (alpha = the robot
-    mask), transforms.json with nerfstudio's fields and splits, our metric frame (train it with
-    `ns-train METHOD nerfstudio-data --data OUT --center-method none --auto-scale-poses False`).
+    mask), transforms.json with nerfstudio's fields and splits, our metric frame. Prints the `ns-train`
+    line that reads it right (also in transforms.json's nerfstudio_notes): `--center-method none
+    --auto-scale-poses False` for metres, and with depth `--depth-unit-scale-factor 0.0001` (nerfstudio
+    takes the depth unit only from that option; its default is millimetres).
 
     Args:
         target: the tool: nerfstudio.
@@ -282,3 +301,4 @@ def export(
         f"({len(meta['train_filenames'])} train, {len(meta['val_filenames'])} val/test)"
         + (f", {POINTS_FILE}" if "ply_file_path" in meta else "")
     )
+    print(f"  train it with: {meta['nerfstudio_notes']['train_command']}")
