@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from softnerf.robot import TrunkSpec
 from softnerf.tasks.planning import PlanConfig
 from softnerf.viewer.app import (
     SPLIT_COLORS,
@@ -25,6 +26,7 @@ from softnerf.viewer.app import (
     ViewerApp,
     ViewerSettings,
     body_tip,
+    load_inputs,
     newest_checkpoint,
     open_dataset,
     parse_cables_mm,
@@ -240,3 +242,12 @@ def test_the_viewer_on_a_tiny_run(tiny, tmp_path):
     ui.control("detect damage").user()
     assert "**Error** in damage" in app.controls["damage_text"].value
     app.close()
+
+
+def test_a_model_alone_uses_its_own_robot_json():
+    """The shipped model has no dataset beside it: the robot.json in its folder gives the simulator's
+    ground truth (and so the live tip error)."""
+    shipped = Path(__file__).resolve().parents[1] / "models" / "trunk_fast"
+    inputs = load_inputs(shipped, device="cpu")
+    assert inputs["dataset"] is None and inputs["robot"] is not None
+    assert inputs["robot"].length == pytest.approx(TrunkSpec.load(shipped / "robot.json").length)

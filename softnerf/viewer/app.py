@@ -46,7 +46,7 @@ from softnerf.eval.metrics import mask_metrics
 from softnerf.experiments.planning_benchmark import Simulator, plan_and_check, predicted_centerline
 from softnerf.model import SelfModel
 from softnerf.robot import TrunkSpec, simulate_shape
-from softnerf.tasks.commands import run_dataset
+from softnerf.tasks.commands import robot_spec, run_dataset
 from softnerf.tasks.damage import damage_ratio, detect, mask_errors, select_frames, stored_reference
 from softnerf.tasks.planning import PlanConfig
 from softnerf.train.samplers import ErrorGuidedPixelSampler
@@ -144,7 +144,8 @@ def parse_cables_mm(text: str, num_cables: int) -> np.ndarray:
 
 def load_inputs(run: str | Path, data: str | Path | None = None, device: str = "auto") -> dict[str, Any]:
     """What the viewer shows, read and checked: {"model", "checkpoint", "dataset" (default: the run's
-    own, from RUN/dataset.json, if it exists), "robot" (its robot.json's TrunkSpec or None), "run",
+    own, from RUN/dataset.json, if it exists), "robot" (the dataset's robot.json, else the run's own or the
+    one beside the model file, as a TrunkSpec; None without one), "run",
     "device"}.
 
     Raises:
@@ -158,6 +159,8 @@ def load_inputs(run: str | Path, data: str | Path | None = None, device: str = "
     robot = None
     if dataset is not None and dataset.robot is not None:
         robot = TrunkSpec.from_dict(dataset.robot, source=str(Path(dataset.root) / "robot.json"))
+    else:  # a model alone (a shipped model: models/trunk_fast): its own robot.json, if it has one
+        robot = robot_spec(Path(run))
     return {"model": model, "checkpoint": path, "dataset": dataset, "robot": robot, "run": Path(run),
             "device": device}  # fmt: skip
 
@@ -469,7 +472,7 @@ class ViewerApp:
                 )
         with ui.folder("Ground truth (simulator)"):
             if self.robot is None:
-                ui.markdown("No robot.json with this dataset: no simulator to compare with.")
+                ui.markdown("No robot.json with this dataset or run: no simulator to compare with.")
             else:
                 self.controls["truth"] = ui.checkbox("show simulator body", True, self.on_truth_toggle)
                 self.controls["side"] = ui.checkbox("side by side", False, self.on_side_toggle)
