@@ -1,4 +1,5 @@
-"""Is the backbone's cables -> arcs map the limit between training settings? (docs/results/precision.md)
+"""Is the backbone's cables -> arcs map the limit between training settings?
+(docs/results/precision/README.md)
 
     .venv/bin/python benchmarks/arc_map.py RUN/model.pt DATA [--degrees 0 1 2 3] [--json FILE]
 

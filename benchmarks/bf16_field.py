@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--points", type=int, default=262144)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--json", type=Path, default=ROOT / "docs" / "results" / "bf16_field.json")
+    p.add_argument("--json", type=Path, default=ROOT / "docs" / "results" / "speed" / "bf16_field.json")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)

@@ -1,5 +1,5 @@
 """Does the held-out tip error follow how far a setting lies from the training settings?
-(docs/results/precision.md)
+(docs/results/precision/README.md)
 
     .venv/bin/python benchmarks/cable_coverage.py DATA [PRECISION_JSON ...] [--planning PLANNING_JSON ...]
         [--json FILE]

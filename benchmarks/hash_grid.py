@@ -1,7 +1,7 @@
 """Speed of the hash grid on the CPU: the pure-PyTorch path against the fused kernel (model/hash_kernel.py).
 
     .venv/bin/python benchmarks/hash_grid.py [--preset fast] [--points 24576] [--reps 5] [--threads 1,2]
-                                             [--out docs/results/hash_grid.json]
+                                             [--out docs/results/speed/hash_grid.json]
 
 Workloads, each in points/s (median of --reps; both paths take turns in every repetition, each timed on
 its second consecutive call):
@@ -106,7 +106,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--threads", default="1,2")
     ap.add_argument("--kinds", default="rays,uniform")
-    ap.add_argument("--out", type=Path, default=Path("docs/results/hash_grid.json"))
+    ap.add_argument("--out", type=Path, default=Path("docs/results/speed/hash_grid.json"))
     args = ap.parse_args()
     torch.set_flush_denormal(True)
     hash_kernel.available(required=True)  # build (or load the cached build) before any timing

@@ -114,7 +114,7 @@ def main() -> None:
     ap.add_argument("--candidates", type=int, default=1000)
     ap.add_argument("--threads", default="1,2")
     ap.add_argument("--baseline", default=None, help="git revision to measure in the same run")
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "inference.json")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "speed" / "inference.json")
     ap.add_argument("--inner", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     threads = [int(t) for t in args.threads.split(",")]

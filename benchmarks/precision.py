@@ -14,7 +14,7 @@ Rows (each a config made from the `fast` preset, trained with `--iters` and its 
 - `precise`: the `precise` preset (the same config as `backbone_lr3`, under its own preset name).
 
 Rows of options since deleted as measured no gain (config_error, mask_sdf, deformation, warp_only,
-box_error_map, cable_jitter) are in git history and docs/results/precision.md.
+box_error_map, cable_jitter) are in git history and docs/results/precision/README.md.
 
 Each row trains in its own process (`softnerf train`, one thread unless `--threads`), then
 `softnerf eval` meshes every test configuration at `--resolution`^3 and scores it

@@ -1,4 +1,4 @@
-"""Where a model's surface sits against the true one, along the body (docs/results/precision.md).
+"""Where a model's surface sits against the true one, along the body (docs/results/precision/README.md).
 
     .venv/bin/python benchmarks/surface_offset.py RUN/model.pt DATA [--configs 21] [--json FILE]
 

@@ -118,7 +118,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--rows", default="kernel,torch,scaled")
     ap.add_argument("--scaled-iters", type=int, default=800)
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "time_to_quality.json")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "speed" / "time_to_quality.json")
     ap.add_argument("--row-out", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--row", choices=sorted(ROWS), default="kernel", help=argparse.SUPPRESS)
     args = ap.parse_args()

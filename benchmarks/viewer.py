@@ -8,7 +8,7 @@ through the viser server, no browser connected).
 Without --run it makes a model to time: the `tiny` dataset and the `fast` preset trained for --iters
 iterations (the `fast` architecture, so the cost per query is the real one; the shape is not converged).
 Cable sets: --updates random sets inside the model's range (seeded); each is meshed coarse, then fine.
-Prints a table and writes --out (docs/results/viewer.json) with the machine and its load.
+Prints a table and writes --out (docs/results/speed/viewer.json) with the machine and its load.
 
 --screenshot serves the viewer on the run, renders one camera's model view, opens the page in headless
 Chromium (Debian's /usr/bin/chromium through playwright) and saves the picture.
@@ -112,7 +112,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     ap.add_argument("--ui", choices=["viser", "recording"], default="viser")
-    ap.add_argument("--out", type=Path, default=Path("docs/results/viewer.json"))
+    ap.add_argument("--out", type=Path, default=Path("docs/results/speed/viewer.json"))
     ap.add_argument("--screenshot", type=Path, default=None, help="also save a screenshot of the page here")
     a = ap.parse_args()
     setup_cpu(a.threads)

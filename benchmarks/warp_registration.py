@@ -1,4 +1,5 @@
-"""How well a backbone model's warp registers the true bodies (`field.backbone`, docs/results/precision.md).
+"""How well a backbone model's warp registers the true bodies (`field.backbone`).
+(docs/results/precision/README.md)
 
     .venv/bin/python benchmarks/warp_registration.py RUN/model.pt DATA [--json FILE]
 

@@ -374,7 +374,7 @@ class Config:
 
 
 # Options that were measured, did not pay and were deleted (their history: git and docs/results/
-# precision.md): (class, field) -> the value that meant "off". A saved config that holds one at that
+# precision/README.md): (class, field) -> the value that meant "off". A saved config that holds one at that
 # value still loads (the field is dropped); one that used it cannot be rebuilt by this version.
 REMOVED: dict[tuple[str, str], Any] = {
     ("FieldConfig", "kinematic_init"): "torch",
@@ -406,7 +406,7 @@ def _from_dict(cls: type, data: dict[str, Any], source: str) -> Any:
                 continue
             raise ValueError(
                 f"{source}: {key} = {value!r}: this option was removed (measured no gain, "
-                f"docs/results/precision.md); a run that used it needs the version that made it"
+                f"docs/results/precision/README.md); a run that used it needs the version that made it"
             )
         if key not in fields:
             raise ValueError(f"{source}: unknown field {key!r} in {cls.__name__}")
@@ -479,7 +479,7 @@ def precise() -> Config:
     """`fast` with each point unbent along a cable-driven centre line before the hash grid
     (`field.backbone`, beyond the paper) and that warp at three times the MLPs' learning rate: the tip
     and the bends of cable settings it was not trained on come out right far more often, at 1.7-2.4x
-    the time per step (docs/results/precision.md, on both test robots)."""
+    the time per step (docs/results/precision/README.md, on both test robots)."""
     cfg = fast()
     cfg.preset = "precise"
     cfg.field.backbone = True
