@@ -16,7 +16,9 @@ Writes DIR/generalization.json (or --json): {"robots": [{"name", "cables", "leng
 "train_wall_s", "in_hull"}], "commit", "dirty", "command", "machine"}; each split's record holds f1mm,
 f2mm, f5mm (percent, means over settings), tip_median_mm, tip_worst_mm and wrong_direction (settings
 whose predicted tip deflection is more than 45 degrees from the true one, `eval.metrics.bend_angle`).
-Prints the table. Datasets are cached under DIR/data by their settings.
+Prints the table. Datasets are cached under DIR/data by their settings. `--gather A.json B.json ...`
+trains nothing: it merges runs made separately (each robot record keeps its own commit, command and
+machine) into --json and prints one table.
 """
 
 from __future__ import annotations
@@ -143,16 +145,17 @@ def _f(v) -> str:
 
 def table(robots: list[dict]) -> str:
     head = (
-        "| robot | cables | length | split | F@1mm | F@2mm | F@5mm | tip median mm | tip worst mm "
+        "| robot | cables | length | design | split | F@1mm | F@2mm | F@5mm | tip median mm | tip worst mm "
         "| wrong dir. | in hull |"
     )
-    lines = [head, "|" + "---|" * 11]
+    lines = [head, "|" + "---|" * 12]
     for r in robots:
         for key in ("heldout", "val", "train"):
             s = r[key]
             hull = f"{100 * r['in_hull'][key]:.0f} %" if key in r["in_hull"] else ""
             lines.append(
-                f"| {r['name']} | {r['cables']} | {100 * r['length_m']:.0f} cm | {key} | {_f(s['f1mm'])} | "
+                f"| {r['name']} | {r['cables']} | {100 * r['length_m']:.0f} cm | {r['design']} | {key} | "
+                f"{_f(s['f1mm'])} | "
                 f"{_f(s['f2mm'])} | {_f(s['f5mm'])} | {_f(s['tip_median_mm'])} | {_f(s['tip_worst_mm'])} | "
                 f"{s['wrong_direction']} / {s['bend_measured']} | {hull} |"
             )
@@ -176,8 +179,31 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--train-seed", type=int, default=0)
     p.add_argument("--parallel", type=int, default=1, help="robots at once (one thread each)")
     p.add_argument("--json", type=Path, default=None)
+    p.add_argument(
+        "--gather",
+        type=Path,
+        nargs="+",
+        default=None,
+        help="train nothing: merge these generalization JSONs into --json and print one table",
+    )
     p.add_argument("extra", nargs="*", help="after --: more `softnerf train` options for every robot")
     args = p.parse_args(argv)
+    if args.gather:
+        parts = [json.loads(f.read_text()) for f in args.gather]
+        merged = {
+            "benchmark": "generalization",
+            "robots": [{**r, "commit": part["commit"], "dirty": part["dirty"], "command": part["command"],
+                        "machine": part["machine"], "load_at_start": part["load_at_start"],
+                        "load_at_end": part["load_at_end"]} for part in parts for r in part["robots"]],
+            "commit": sorted({part["commit"] for part in parts}),
+            "dirty": any(part["dirty"] for part in parts),
+            "command": command_line(),
+            "machine": machine_info(),
+            "gathered": [str(f) for f in args.gather],
+        }  # fmt: skip
+        write_json(args.json or args.out / "generalization.json", merged)
+        print(table(merged["robots"]))
+        return
     args.out.mkdir(parents=True, exist_ok=True)
     names = [n.strip() for n in args.robots.split(",") if n.strip()]
     state = git_state(ROOT)
