@@ -122,7 +122,7 @@ class FieldConfig:
 
 @dataclass
 class TRBSTConfig:
-    """The TRBST baseline (Hu, Lin, Lipson). The defaults are our runs so far (PAPER.md's description
+    """The TRBST baseline (Hu, Lin, Lipson). The defaults are our runs so far (docs/paper.md's description
     plus the changes named below); `TRBSTConfig.faithful()` is TRBST as its released code does it
     (github.com/H-Y-H-Y-H/SelfSimRobot: model.py, func.py, train.py, eval/eval.py), each switch's
     faithful value named in its comment."""
@@ -131,7 +131,7 @@ class TRBSTConfig:
     cmd_frequencies: int = 10
     branch_width: int = 128  # model.py FBV_SM(d_filter=128)
     occupancy_threshold: float = 0.5  # the surface level (until calibrated, see `level_from`)
-    # Ours, not PAPER.md's: with relu, one step that pushes o1 below zero everywhere ends training (every
+    # Ours, not docs/paper.md's: with relu, one step that pushes o1 below zero everywhere ends training (every
     # ray renders 0, no gradient reaches any weight; measured on `default`: dead after ~60 iterations).
     # softplus keeps a gradient, and the o1 bias starts at `init_density_bias` so that a ray through the
     # whole box starts near 0.2 rather than ~5 (64 samples without transmittance).

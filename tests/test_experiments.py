@@ -57,7 +57,7 @@ from softnerf.train.trainer import Trainer
 from softnerf.utils import pick_evenly
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-PAPER_ROWS = {  # PAPER.md, Table II
+PAPER_ROWS = {  # docs/paper.md, Table II
     "TRBST (baseline)": (0.314, 0.915, 90.112),
     "w/o error-guide": (0.232, 0.803, 93.732),
     "SoftNeRF": (0.241, 0.766, 95.375),

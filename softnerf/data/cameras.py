@@ -1,6 +1,6 @@
 """Pinhole cameras (OpenGL / nerfstudio convention), rays, projection and the multi-view rig.
 
-Conventions (DESIGN.md): `c2w` is the camera-to-world matrix with OpenGL camera axes, +X right, +Y up,
+Conventions (docs/design.md): `c2w` is the camera-to-world matrix with OpenGL camera axes, +X right, +Y up,
 +Z back, so the camera looks along its -Z axis. Pixel (col, row) = (u, v) covers [u, u+1) x [v, v+1);
 its centre is (u + 0.5, v + 0.5). Rows grow downwards. Lens distortion is OpenCV's radial-tangential
 model (k1, k2, p1, p2, k3: the radial factor 1 + k1 r^2 + k2 r^4 + k3 r^6) on the normalised image

@@ -1,4 +1,4 @@
-"""The dataset on disk (DESIGN.md "Dataset on disk"): writing it atomically and reading it back, checked.
+"""The dataset on disk (docs/design.md "Dataset on disk"): writing it atomically and reading it back, checked.
 
 Layout::
 

@@ -57,7 +57,7 @@ from scipy.spatial import cKDTree
 
 from softnerf.utils import keep_denormals
 
-BASE_POINT = (0.0, 0.0, 0.0)  # the robot's base: the world origin (README, "Dataset format")
+BASE_POINT = (0.0, 0.0, 0.0)  # the robot's base: the world origin (docs/data.md)
 REST_AXIS = (1.0, 0.0, 0.0)  # the robot's rest axis: +X
 BASE_BAND_M = 0.002
 ITERATIONS = 2

@@ -1,7 +1,7 @@
 """Metrics of Table I (3D, in cm), the finer 3D metrics of issue 12 (mm) and the 2D mask metrics (Fig. 8).
 
 3D metrics compare point clouds sampled from the predicted and the ground-truth surface
-(NICE-SLAM / iMAP practice, as PAPER.md states it). Directions: "pred -> gt" is the distance from each
+(NICE-SLAM / iMAP practice, as docs/paper.md states it). Directions: "pred -> gt" is the distance from each
 predicted point to the nearest ground-truth point, "gt -> pred" the reverse. Definitions, with their
 limits, also in docs/results/metrics.md.
 

@@ -1,6 +1,6 @@
 """The simulated trunk: geometry, material, cables and mechanics settings (`robot.json`).
 
-Modelled on SofaGym's Trunk (see PAPER.md): a tapered silicone trunk of 11 discs joined by 10 thin
+Modelled on SofaGym's Trunk (see docs/paper.md): a tapered silicone trunk of 11 discs joined by 10 thin
 V-shaped necks, the first 20 mm clamped, 4 pull-only cables converging toward the tip.
 
 World frame: metres, +Z up, base face at the origin, rest axis along +X, gravity along -Z. The local

@@ -68,7 +68,7 @@ def centerline_from_mesh(
 ) -> np.ndarray:
     """The centreline of a trunk-like surface by slicing it, base to tip.
 
-    From `start` (the base face centre; DESIGN.md puts the base at the origin, the rest axis along +X)
+    From `start` (the base face centre; docs/design.md puts the base at the origin, the rest axis along +X)
     step `step` metres along the current direction and cut the mesh with the plane normal to it. A cut
     through walls nearly parallel to the axis that is round (the spread of its points' distances from
     their centroid, and the mean |cos| between the cut faces' normals and the plane's normal, both below
