@@ -1,6 +1,7 @@
 """A tiny training end to end on a dataset the test simulates: it learns, it resumes, it refuses bad input."""
 
 import csv
+import json
 import math
 
 import numpy as np
@@ -353,3 +354,37 @@ def test_plateau_schedule_in_training_validates_cuts_and_resumes(tiny_data, tmp_
     with pytest.raises(ValueError, match="train.plateau_factor"):
         cfg.train.plateau_factor = 1.0
         cfg.train.__post_init__()
+
+
+def test_training_reports_its_error_on_the_validation_settings(tmp_path, capsys):
+    """A dataset with a val split (settings held out from training): the training never sees them, and
+    the run reports the model's mask error on them beside the training one."""
+    from softnerf.cli import main
+
+    data = tmp_path / "d"
+    simulate_dataset(data, preset="tiny", seed=3, val_configs=1, settings="extremes", progress=False)
+    ds = load_dataset(data)
+    assert len(ds.configs("val")) == 1 and len(ds.configs("train")) == 3
+    run = tmp_path / "r"
+    main(
+        [
+            "train",
+            "--data",
+            str(data),
+            "--out",
+            str(run),
+            "--preset",
+            "tiny",
+            "--iters",
+            "30",
+            "--no-progress",
+        ]
+    )
+    out = capsys.readouterr().out
+    summary = json.loads((run / "summary.json").read_text())
+    assert "on the 1 validation settings" in out
+    assert 0.0 <= summary["val_mask_mse_down"] <= 1.0 and summary["val_images"] == len(ds.split("val"))
+    trained_on = {
+        tuple(c) for c in Trainer(_cfg(1), ds, device="cpu", progress=False).data.cable_lengths.tolist()
+    }
+    assert not trained_on & {tuple(np.float32(ds.configs("val")[c]).tolist()) for c in ds.configs("val")}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
@@ -73,10 +74,17 @@ def train(args: list[str], prog: str = "softnerf train") -> None:
         tensorboard=cmd.tensorboard,
     )
     err = model.meta.get("train_error", {})
+    summary_path = Path(cmd.out) / "summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+    val = (
+        f", on the {summary['val_settings']} validation settings {summary['val_mask_mse_down']:.4f}"
+        if "val_mask_mse_down" in summary
+        else ""
+    )
     print(
         f"trained {model.method} for {model.meta.get('iterations')} iterations in "
         f"{model.meta.get('train_seconds', 0):.0f} s; mask MSE on training views (1/N res): "
-        f"{err.get('mask_mse_down', float('nan')):.4f}; model: {Path(cmd.out) / 'model.pt'}"
+        f"{err.get('mask_mse_down', float('nan')):.4f}{val}; model: {Path(cmd.out) / 'model.pt'}"
     )
 
 

@@ -429,21 +429,24 @@ class Trainer:
 
     # -- error maps (Sec. II-C) ------------------------------------------------------------------
     @torch.no_grad()
-    def render_masks_down(self, image_ids: torch.Tensor, sampler: Any = None) -> torch.Tensor:
-        """The model's masks of the given images through the pixels `sampler.block_pixels(i)` gives:
-        the centres of an error map's blocks (default the training's, `error_sampler`), (len, h * w), or
-        the validation's grid. Rendered from the SDF at the samples' section ends with Eq. 6 directly
-        (no gradients needed)."""
+    def render_masks_down(
+        self, image_ids: torch.Tensor, sampler: Any = None, images: TrainImages | None = None
+    ) -> torch.Tensor:
+        """The model's masks of the given images (of `images`, default the training ones) through the
+        pixels `sampler.block_pixels(i)` gives: the centres of an error map's blocks (default the
+        training's, `error_sampler`), (len, h * w), or the validation's grid. Rendered from the SDF at the
+        samples' section ends with Eq. 6 directly (no gradients needed)."""
         self.net.eval()
         sampler = self.error_sampler if sampler is None else sampler
+        data = self.data if images is None else images
         out = []
         for i in image_ids.tolist():
             pix = sampler.block_pixels(i)
             n_pix = pix.shape[0]
-            c2w = self.data.c2w[i].expand(n_pix, 4, 4)
-            K = self.data.intrinsics[i].expand(n_pix, 4)
+            c2w = data.c2w[i].expand(n_pix, 4, 4)
+            K = data.intrinsics[i].expand(n_pix, 4)
             o, d = pixel_rays(c2w, K, pix)
-            f_k = self.net.kinematic_features(self.data.cable_lengths[i : i + 1].to(self.device))
+            f_k = self.net.kinematic_features(data.cable_lengths[i : i + 1].to(self.device))
             out.append(self.net.render_mask(o.to(self.device), d.to(self.device), f_k)[0])
         return torch.stack(out).cpu()
 
@@ -833,8 +836,8 @@ def finish_run(trainer: Trainer, dataset: Any) -> SelfModel:
     or from the training split's ground-truth meshes where it has them; then
     RUN/model.pt and RUN/summary.json."""
     model, out = trainer.model, trainer.out
-    summary = training_summary(trainer)
-    model.meta["train_error"] = summary
+    summary = training_summary(trainer, dataset)
+    model.meta["train_error"] = {k: v for k, v in summary.items() if not k.startswith("val_")}
     mask_level = model.calibrate_on_training_masks(dataset)  # None unless the method's level is from masks
     if mask_level is not None:
         model.meta["occupancy_level"] = mask_level
@@ -855,21 +858,28 @@ def finish_run(trainer: Trainer, dataset: Any) -> SelfModel:
     return model
 
 
-def training_summary(trainer: Trainer, max_images: int = 256) -> dict[str, float]:
-    """The model's own mask error on (a seeded subset of) its training images, at 1/N resolution over the
-    whole image (N = train.error_downsample, whichever error map trained it): the reference of damage
-    detection's "block" measure."""
-    n, data = len(trainer.data), trainer.data
+def mask_error_down(trainer: Trainer, data: TrainImages, max_images: int = 256) -> tuple[float, int]:
+    """The model's mask MSE on (a seeded subset of) these images at 1/N resolution over the whole image
+    (N = train.error_downsample), and the number of images."""
+    n = len(data)
     ids = torch.randperm(n, generator=torch.Generator().manual_seed(0))[: min(n, max_images)]
     blocks = ErrorGuidedPixelSampler(1, data.height, data.width, trainer.tcfg.error_downsample)
-    rendered = trainer.render_masks_down(ids, blocks)
+    rendered = trainer.render_masks_down(ids, blocks, data)
     errors = []
     for j, i in enumerate(ids.tolist()):
         down = blocks.downsample_mask(data.mask[i]).reshape(-1)
         errors.append(float(((rendered[j] - down) ** 2).mean()))
-    return {
-        "mask_mse_down": float(np.mean(errors)),
-        "images": len(errors),
-        "iterations": trainer.iteration,
-        "train_seconds": round(trainer.elapsed, 2),
-    }
+    return float(np.mean(errors)), len(errors)
+
+
+def training_summary(trainer: Trainer, dataset: Any = None, max_images: int = 256) -> dict[str, float]:
+    """The model's own mask error on its training images (`mask_error_down`): the reference of damage
+    detection's "block" measure; and, where the dataset has a validation split (settings held out from
+    training, for choosing settings on), the same on its images as "val_mask_mse_down"."""
+    mse, n = mask_error_down(trainer, trainer.data, max_images)
+    out = {"mask_mse_down": mse, "images": n, "iterations": trainer.iteration,
+           "train_seconds": round(trainer.elapsed, 2)}  # fmt: skip
+    if dataset is not None and dataset.split("val"):
+        val_mse, n_val = mask_error_down(trainer, TrainImages(dataset, "val"), max_images)
+        out.update(val_mask_mse_down=val_mse, val_images=n_val, val_settings=len(dataset.configs("val")))
+    return out
