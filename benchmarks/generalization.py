@@ -90,7 +90,8 @@ def run_robot(name: str, args: argparse.Namespace) -> dict:
              "--seed", str(args.seed), "--workers", "1", *robot_args],
             check=True, env=env, cwd=ROOT,
         )  # fmt: skip
-    run = args.out / "runs" / f"{tag}_{args.preset}_i{args.iters or 'preset'}_ts{args.train_seed}"
+    label = f"_{args.label}" if args.label else ""
+    run = args.out / "runs" / f"{tag}_{args.preset}{label}_i{args.iters or 'preset'}_ts{args.train_seed}"
     train = [
         sys.executable, "-m", "softnerf.cli", "train", "--data", str(data), "--out", str(run),
         "--preset", args.preset, "--train.threads", "1", "--train.seed", str(args.train_seed),
@@ -108,6 +109,7 @@ def run_robot(name: str, args: argparse.Namespace) -> dict:
         "length_m": spec.length,
         "train_settings": args.settings,
         "preset": args.preset,
+        "label": args.label or args.preset,
         "options": args.extra,
         "design": args.design,
         "seed": args.seed,
@@ -145,16 +147,17 @@ def _f(v) -> str:
 
 def table(robots: list[dict]) -> str:
     head = (
-        "| robot | cables | length | design | split | F@1mm | F@2mm | F@5mm | tip median mm | tip worst mm "
+        "| robot | cables | length | row | design | split | F@1mm | F@2mm | F@5mm | tip median mm | tip worst mm "
         "| wrong dir. | in hull |"
     )
-    lines = [head, "|" + "---|" * 12]
+    lines = [head, "|" + "---|" * 13]
     for r in robots:
         for key in ("heldout", "val", "train"):
             s = r[key]
             hull = f"{100 * r['in_hull'][key]:.0f} %" if key in r["in_hull"] else ""
             lines.append(
-                f"| {r['name']} | {r['cables']} | {100 * r['length_m']:.0f} cm | {r['design']} | {key} | "
+                f"| {r['name']} | {r['cables']} | {100 * r['length_m']:.0f} cm | {r.get('label', r['preset'])} | "
+                f"{r['design']} | {key} | "
                 f"{_f(s['f1mm'])} | "
                 f"{_f(s['f2mm'])} | {_f(s['f5mm'])} | {_f(s['tip_median_mm'])} | {_f(s['tip_worst_mm'])} | "
                 f"{s['wrong_direction']} / {s['bend_measured']} | {hull} |"
@@ -177,6 +180,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--iters", type=int, default=None, help="iterations (default: the preset's)")
     p.add_argument("--seed", type=int, default=0, help="the dataset's seed (settings, held-out draws)")
     p.add_argument("--train-seed", type=int, default=0)
+    p.add_argument("--label", default="", help="the row's name when `-- OPTIONS` change the preset")
     p.add_argument("--parallel", type=int, default=1, help="robots at once (one thread each)")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument(
