@@ -2,7 +2,7 @@
 it never saw.
 
     .venv/bin/python benchmarks/generalization.py --out DIR [--robots trunk3,finger2,arm5,stubby6]
-        [--preset precise] [--design extremes] [--settings 20] [--views 24] [--resolution 160]
+        [--preset precise] [--design halton] [--settings 20] [--views 24] [--resolution 160]
         [--test 8] [--val 4] [--iters N] [--seed S] [--parallel 2] [--json FILE]
 
 Per robot (`examples/robots/NAME.json`, or `default` for the built-in trunk): `softnerf simulate` with
@@ -147,8 +147,8 @@ def _f(v) -> str:
 
 def table(robots: list[dict]) -> str:
     head = (
-        "| robot | cables | length | row | design | split | F@1mm | F@2mm | F@5mm | tip median mm | tip worst mm "
-        "| wrong dir. | in hull |"
+        "| robot | cables | length | row | design | split | F@1mm | F@2mm | F@5mm | tip median mm "
+        "| tip worst mm | wrong dir. | in hull |"
     )
     lines = [head, "|" + "---|" * 13]
     for r in robots:
@@ -156,8 +156,8 @@ def table(robots: list[dict]) -> str:
             s = r[key]
             hull = f"{100 * r['in_hull'][key]:.0f} %" if key in r["in_hull"] else ""
             lines.append(
-                f"| {r['name']} | {r['cables']} | {100 * r['length_m']:.0f} cm | {r.get('label', r['preset'])} | "
-                f"{r['design']} | {key} | "
+                f"| {r['name']} | {r['cables']} | {100 * r['length_m']:.0f} cm | "
+                f"{r.get('label', r['preset'])} | {r['design']} | {key} | "
                 f"{_f(s['f1mm'])} | "
                 f"{_f(s['f2mm'])} | {_f(s['f5mm'])} | {_f(s['tip_median_mm'])} | {_f(s['tip_worst_mm'])} | "
                 f"{s['wrong_direction']} / {s['bend_measured']} | {hull} |"
@@ -170,7 +170,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--robots", default="trunk3,finger2,arm5,stubby6")
     p.add_argument("--preset", default="precise")
-    p.add_argument("--design", default="extremes", choices=("pool", "halton", "extremes"))
+    p.add_argument("--design", default="halton", choices=("pool", "halton"))
     p.add_argument("--settings", type=int, default=20, help="training settings per robot")
     p.add_argument("--views", type=int, default=24)
     p.add_argument("--resolution", type=int, default=160)

@@ -3,20 +3,12 @@ and `softnerf capture-plan`."""
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 import pytest
 
 from softnerf.cli import main
 from softnerf.data.real import read_cables_csv
-from softnerf.data.settings import (
-    extreme_settings,
-    halton_settings,
-    in_hull_share,
-    training_settings,
-    uniform_settings,
-)
+from softnerf.data.settings import halton_settings, in_hull_share, uniform_settings
 from softnerf.data.simulate import SimulateConfig, choose_test_configs, dataset_settings
 from softnerf.robot import TrunkSpec
 
@@ -27,42 +19,28 @@ def _unit(box, x):
     return (x - box[:, 0]) / (box[:, 1] - box[:, 0])
 
 
-def test_extremes_film_every_corner_first_then_fill_the_box():
-    x = extreme_settings(BOX3, 20, seed=1)
-    u = _unit(BOX3, x)
-    corners = {tuple(c) for c in itertools.product((0.0, 1.0), repeat=3)}
-    assert {tuple(np.round(r, 12)) for r in u[:8]} == corners
-    assert np.allclose(u[0], 1.0)  # the relaxed pose (all cables longest) comes first
-    fill = u[8:]
-    assert np.all((fill > 0) & (fill < 1))  # the fill is inside, not more corners
-    assert len({tuple(r) for r in np.round(u, 9)}) == 20
-
-    # space-filling: the fill keeps its points farther apart than a Halton draw of the same size
-    def min_gap(p):
-        d = np.linalg.norm(p[:, None] - p[None], axis=-1)
-        return d[np.triu_indices(len(p), 1)].min()
-
-    assert min_gap(u) > min_gap(_unit(BOX3, halton_settings(BOX3, 20, seed=1)))
+def test_settings_lie_in_the_range_and_held_out_ones_are_uniform_and_independent():
+    train = halton_settings(BOX3, 20, seed=1)
+    assert np.all((train >= BOX3[:, 0]) & (train <= BOX3[:, 1]))
+    held = _unit(BOX3, uniform_settings(BOX3, 4000, seed=1))
+    # uniform: each cable's tenths of the range get a tenth of the draws
+    for c in range(3):
+        share = np.bincount((held[:, c] * 10).astype(int), minlength=10) / len(held)
+        assert np.abs(share - 0.1).max() < 0.02
+    assert not np.allclose(uniform_settings(BOX3, 20, seed=1), train)
 
 
-def test_with_all_corners_filmed_every_new_command_is_an_interpolation():
-    queries = _unit(BOX3, uniform_settings(BOX3, 400, seed=3))
-    assert in_hull_share(_unit(BOX3, extreme_settings(BOX3, 20)), queries) == 1.0
-    assert in_hull_share(_unit(BOX3, halton_settings(BOX3, 20)), queries) < 0.9
-
-
-def test_many_cables_take_at_most_half_the_budget_in_corners():
-    box = np.tile([[0.1, 0.2]], (6, 1))
-    u = _unit(box, extreme_settings(box, 20))
-    is_corner = np.all((np.abs(u) < 1e-12) | (np.abs(u - 1) < 1e-12), axis=1)
-    assert is_corner.sum() == 10 and is_corner[:10].all()
-    assert np.allclose(u[0], 1.0)
+def test_in_hull_share_against_a_known_hull():
+    cube = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=float)
+    queries = np.array([[0.5, 0.5, 0.5], [0.1, 0.9, 0.2], [1.5, 0.5, 0.5], [0.5, -0.1, 0.5]])
+    assert in_hull_share(cube, queries) == 0.5
+    assert in_hull_share(cube[:3], queries) == 0.0  # a flat hull holds nothing
 
 
 @pytest.mark.parametrize("bad", [np.array([[0.2, 0.1]]), np.array([0.1, 0.2]), np.array([[0.1, np.nan]])])
 def test_a_bad_range_is_refused_naming_the_field(bad):
     with pytest.raises(ValueError, match="cable_length_range"):
-        training_settings(bad, 5)
+        halton_settings(bad, 5)
 
 
 def test_pool_design_keeps_the_original_draw_and_adds_a_validation_subset():
@@ -74,12 +52,11 @@ def test_pool_design_keeps_the_original_draw_and_adds_a_validation_subset():
     assert all(a == b for a, b in zip(splits, with_val) if b != "val")  # the test ids do not move
 
 
-def test_designs_are_scored_on_the_same_uniform_held_out_settings():
-    a, sa = dataset_settings(BOX3, 26, 4, 2, "halton", seed=5)
-    b, sb = dataset_settings(BOX3, 26, 4, 2, "extremes", seed=5)
-    assert sa == sb == ["train"] * 20 + ["test"] * 4 + ["val"] * 2
-    assert np.array_equal(a[20:], b[20:]) and not np.array_equal(a[:20], b[:20])
-    assert np.array_equal(a[20:], uniform_settings(BOX3, 6, seed=5))
+def test_halton_design_holds_out_uniform_settings_drawn_apart_from_the_training_ones():
+    lengths, splits = dataset_settings(BOX3, 26, 4, 2, "halton", seed=5)
+    assert splits == ["train"] * 20 + ["test"] * 4 + ["val"] * 2
+    assert np.array_equal(lengths[:20], halton_settings(BOX3, 20, seed=5))
+    assert np.array_equal(lengths[20:], uniform_settings(BOX3, 6, seed=5))
 
 
 def test_simulate_config_checks_the_splits():
@@ -97,7 +74,8 @@ def test_capture_plan_writes_a_cables_csv_the_importer_reads(tmp_path, capsys):
     assert table.cable_names == spec.cable_names and len(table.names) == 15
     assert table.splits == ["train"] * 12 + ["test"] * 3
     box = np.asarray(spec.cable_length_range)
-    assert np.allclose(table.lengths[:12], extreme_settings(box, 12), atol=1e-6)
+    assert np.allclose(table.lengths[:12], halton_settings(box, 12), atol=1e-6)
+    assert np.allclose(table.lengths[12:], uniform_settings(box, 3), atol=1e-6)
     before = out.read_text()
     with pytest.raises(SystemExit):
         main(["capture-plan", "--settings", "5", "--out", str(out)])

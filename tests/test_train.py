@@ -362,7 +362,7 @@ def test_training_reports_its_error_on_the_validation_settings(tmp_path, capsys)
     from softnerf.cli import main
 
     data = tmp_path / "d"
-    simulate_dataset(data, preset="tiny", seed=3, val_configs=1, settings="extremes", progress=False)
+    simulate_dataset(data, preset="tiny", seed=3, val_configs=1, settings="halton", progress=False)
     ds = load_dataset(data)
     assert len(ds.configs("val")) == 1 and len(ds.configs("train")) == 3
     run = tmp_path / "r"

@@ -11,7 +11,7 @@ import numpy as np
 import tyro
 
 from softnerf.data.dataset import load_dataset
-from softnerf.data.settings import Design, training_settings, uniform_settings
+from softnerf.data.settings import halton_settings, uniform_settings
 from softnerf.data.simulate import SimulateConfig, simulate_dataset
 from softnerf.robot import TrunkSpec
 from softnerf.utils import atomic_write_text
@@ -39,20 +39,19 @@ def simulate(config: Annotated[SimulateConfig, tyro.conf.arg(name="")]) -> None:
 def capture_plan(
     robot: Path | None = None,
     settings: int = 20,
-    design: Design = "extremes",
     test: int = 0,
     seed: int = 0,
     out: Path | None = None,
     overwrite: bool = False,
 ) -> None:
-    """The cable settings to film (softnerf.data.settings): the range's corners, then a space-filling
-    fill, so that later commands are interpolations. Prints them, or writes a cables.csv for
-    `softnerf import-video --cables` (one row per setting; `--test` more rows drawn uniformly, to hold out).
+    """The cable settings to film (softnerf.data.settings): a space-filling (scrambled Halton) set for
+    training and, with `--test`, settings drawn uniformly over the range to hold out, as a user's next
+    command is. Prints them, or writes a cables.csv for `softnerf import-video --cables` (one row per
+    setting, with its split).
 
     Args:
         robot: the robot.json whose cable_length_range to plan in (default: the built-in trunk).
         settings: training settings to film.
-        design: extremes (corners, then fill) or halton.
         test: uniform settings to film as well and hold out.
         seed: seed of the fill and of the held-out draws.
         out: the CSV to write (refused if it exists, unless --overwrite).
@@ -60,13 +59,9 @@ def capture_plan(
     """
     spec = TrunkSpec() if robot is None else TrunkSpec.load(robot)
     box = np.asarray(spec.cable_length_range, dtype=np.float64)
-    if design == "pool":
-        raise ValueError(
-            "design: capture-plan takes extremes or halton (pool is the simulator's legacy draw)"
-        )
     if settings < 1 or test < 0:
         raise ValueError(f"settings: must be >= 1 and test >= 0, got {settings} and {test}")
-    rows = np.vstack([training_settings(box, settings, design, seed), uniform_settings(box, test, seed)])
+    rows = np.vstack([halton_settings(box, settings, seed), uniform_settings(box, test, seed)])
     split = ["train"] * settings + ["test"] * test
     header = ["name", *spec.cable_names, "split"]
     lines = [",".join(header)] + [
@@ -83,4 +78,4 @@ def capture_plan(
     if out.exists() and not overwrite:
         raise FileExistsError(errno.EEXIST, "exists; pass --overwrite to replace it", str(out))
     atomic_write_text(out, text)
-    print(f"wrote {out}: {settings} settings to film ({design}){f' and {test} to hold out' if test else ''}")
+    print(f"wrote {out}: {settings} settings to film{f' and {test} to hold out' if test else ''}")

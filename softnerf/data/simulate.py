@@ -36,7 +36,7 @@ from softnerf.data.dataset import (
     view_name,
     write_png,
 )
-from softnerf.data.settings import DESIGNS, Design, halton_settings, training_settings, uniform_settings
+from softnerf.data.settings import DESIGNS, Design, halton_settings, uniform_settings
 from softnerf.data.raycast import RayCaster, make_backdrop, robot_surface
 from softnerf.robot import TrunkSpec, simulate_shapes, workspace_box
 from softnerf.utils import check_writable, die_with_parent, fault_point
@@ -104,8 +104,7 @@ class SimulateConfig:
     surface); nerfstudio reads them with --depth-unit-scale-factor 1e-4 (its default 1e-3 is millimetres)."""
     settings: Design = "pool"
     """how the cable settings are chosen (softnerf.data.settings): pool (one Halton pool, test and val a
-    random subset of it), halton (training Halton, test and val uniform), extremes (training: the cable
-    box's corners, then a space-filling fill; test and val uniform, the same as halton's)."""
+    random subset of it), halton (training Halton; test and val drawn uniformly, independently of it)."""
     val_configs: int = 0
     """configurations held out for validation (split "val"): for choosing settings, never scored as test."""
     robot: Path | None = None
@@ -175,7 +174,7 @@ def dataset_settings(
 ) -> tuple[np.ndarray, list[str]]:
     """(configs, C) cable lengths and each configuration's split, for a design (softnerf.data.settings).
     "pool": a Halton pool, test ids as `choose_test_configs` (unchanged), val a seeded subset of the rest.
-    Else: the design's training settings, then the uniform test settings, then the validation ones."""
+    "halton": Halton training settings, then the uniform test settings, then the validation ones."""
     if design == "pool":
         lengths = halton_settings(length_range, n_configs, seed)
         splits = ["train"] * n_configs
@@ -187,7 +186,7 @@ def dataset_settings(
         return lengths, splits
     n_train = n_configs - n_test - n_val
     held = uniform_settings(length_range, n_test + n_val, seed)
-    lengths = np.vstack([training_settings(length_range, n_train, design, seed), held])
+    lengths = np.vstack([halton_settings(length_range, n_train, seed), held])
     return lengths, ["train"] * n_train + ["test"] * n_test + ["val"] * n_val
 
 
@@ -319,7 +318,6 @@ def _simulate_locked(cfg: SimulateConfig, spec: TrunkSpec | None, progress: bool
         "sampler": {
             "pool": "scrambled Halton over cable_length_range",
             "halton": "training: scrambled Halton; test, val: uniform over cable_length_range",
-            "extremes": "training: the range's corners, then a farthest-point fill; test, val: uniform",
         }[cfg.settings],
         "damage_offset": offset.tolist(),
         "rig": {"center": scene_box.mean(axis=0).tolist(), "radius": radius, "views": n_views},
