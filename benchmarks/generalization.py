@@ -36,10 +36,10 @@ from pathlib import Path
 import numpy as np
 
 from softnerf.data.dataset import load_dataset
-from softnerf.data.settings import in_hull_share
 from softnerf.eval.metrics import WRONG_DIRECTION_DEG
 from softnerf.eval.report import command_line, git_state, machine_info
 from softnerf.robot import TrunkSpec
+from softnerf.tasks import cable_coverage
 from softnerf.utils import write_json
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -128,16 +128,13 @@ def run_robot(name: str, args: argparse.Namespace) -> dict:
             )  # fmt: skip
         out[key] = split_record(json.loads((target / "metrics.json").read_text()))
     ds = load_dataset(data, check_images=False)
-    norm = np.asarray(ds.cable_length_range, dtype=np.float64)
+    train = np.array(list(ds.configs("train").values()))
 
-    def unit(split: str) -> np.ndarray:
-        lengths = np.array(list(ds.configs(split).values()))
-        return (lengths - norm[:, 0]) / (norm[:, 1] - norm[:, 0])
+    def inside(split: str) -> float:  # the share of a split's settings inside the training settings' hull
+        return float(cable_coverage(train, np.array(list(ds.configs(split).values())), ds.cable_length_range)
+                     .inside.mean())  # fmt: skip
 
-    out["in_hull"] = {
-        "heldout": in_hull_share(unit("train"), unit("test")),
-        "val": in_hull_share(unit("train"), unit("val")),
-    }
+    out["in_hull"] = {"heldout": inside("test"), "val": inside("val")}
     return out
 
 

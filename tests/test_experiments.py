@@ -263,6 +263,33 @@ def test_demo_command_refuses_a_full_folder(tmp_path):
     assert (tmp_path / "old.txt").is_file()
 
 
+def test_demo_scores_the_shipped_model_beside_the_short_one_on_settings_it_never_saw(tmp_path):
+    """The demo's held-out settings are drawn with their own seed: none is a setting the shipped model
+    (the `fast` dataset, seed 0) was trained on; the shipped model is scored on them with its figures,
+    and a dataset of another robot is not compared, saying so."""
+    from softnerf.data.simulate import dataset_settings
+    from softnerf.experiments.demo import DEMO_SEED, SHIPPED, _shipped_lines
+    from softnerf.robot import TrunkSpec
+
+    data = simulate_dataset(tmp_path / "d", preset="tiny", seed=DEMO_SEED, progress=False)
+    ds = load_dataset(data)
+    box = np.asarray(TrunkSpec().cable_length_range)
+    fast_lengths, fast_splits = dataset_settings(box, 123, 21, 0, "pool", seed=0)  # the shipped model's data
+    trained = fast_lengths[[s == "train" for s in fast_splits]]
+    held = np.array(list(ds.configs("test").values()))
+    assert np.min(np.linalg.norm(held[:, None] - trained[None], axis=-1)) > 1e-4
+    lines = _shipped_lines(SHIPPED, ds, tmp_path, "cpu")
+    text = "\n".join(lines)
+    assert "## The shipped model on the same held-out settings" in text and "`fast` preset" in text
+    assert (tmp_path / "shipped_shapes_side.png").stat().st_size > 0
+    assert "](shipped_shapes_side.png)" in text and "tip error: mean" in text
+    other = simulate_dataset(
+        tmp_path / "t3", preset="tiny", configs=3, test_configs=1, views=2, progress=False,
+        robot=Path(__file__).resolve().parents[1] / "examples" / "robots" / "finger2.json",
+    )  # fmt: skip
+    assert "another robot" in _shipped_lines(SHIPPED, load_dataset(other), tmp_path / "x", "cpu")[0]
+
+
 # ---------------------------------------------------------------- the curve callback
 
 

@@ -8,7 +8,7 @@ import pytest
 
 from softnerf.cli import main
 from softnerf.data.real import read_cables_csv
-from softnerf.data.settings import halton_settings, in_hull_share, uniform_settings
+from softnerf.data.settings import halton_settings, uniform_settings
 from softnerf.data.simulate import SimulateConfig, choose_test_configs, dataset_settings
 from softnerf.robot import TrunkSpec
 
@@ -28,13 +28,6 @@ def test_settings_lie_in_the_range_and_held_out_ones_are_uniform_and_independent
         share = np.bincount((held[:, c] * 10).astype(int), minlength=10) / len(held)
         assert np.abs(share - 0.1).max() < 0.02
     assert not np.allclose(uniform_settings(BOX3, 20, seed=1), train)
-
-
-def test_in_hull_share_against_a_known_hull():
-    cube = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=float)
-    queries = np.array([[0.5, 0.5, 0.5], [0.1, 0.9, 0.2], [1.5, 0.5, 0.5], [0.5, -0.1, 0.5]])
-    assert in_hull_share(cube, queries) == 0.5
-    assert in_hull_share(cube[:3], queries) == 0.0  # a flat hull holds nothing
 
 
 @pytest.mark.parametrize("bad", [np.array([[0.2, 0.1]]), np.array([0.1, 0.2]), np.array([[0.1, np.nan]])])

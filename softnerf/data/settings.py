@@ -54,13 +54,3 @@ def uniform_settings(length_range: np.ndarray, n: int, seed: int = 0, stream: in
     next. Held-out settings (test, then validation) come from this stream."""
     box = _check(length_range, n)
     return _scale(box, np.random.default_rng([seed, stream]).random((n, len(box))))
-
-
-def in_hull_share(train: np.ndarray, queries: np.ndarray) -> float:
-    """The share of `queries` inside the convex hull of `train` (0 where the hull is degenerate)."""
-    from scipy.spatial import Delaunay, QhullError
-
-    try:
-        return float(np.mean(Delaunay(np.asarray(train)).find_simplex(np.asarray(queries)) >= 0))
-    except (QhullError, ValueError):
-        return 0.0

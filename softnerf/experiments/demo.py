@@ -2,11 +2,16 @@
 
 The report (OUT/report.md) shows the held-out configurations' predicted shapes against the true ones
 (OUT/shapes_side.png, from the side, and OUT/shapes_top.png, from above) and their metrics, one row per
-configuration sorted by tip error (definitions: docs/results/metrics.md).
+configuration sorted by tip error (definitions: docs/results/metrics.md). A few hundred iterations on a
+laptop follow the cables only in part, so the report also scores the shipped, fully trained model
+(models/trunk_fast, the same simulated trunk) on the same held-out settings, side by side and named as
+such (OUT/shipped_shapes_*.png). The demo's settings are drawn with their own seed, so none of them is
+one the shipped model was trained on.
 """
 
 from __future__ import annotations
 
+import json
 import shutil
 import time
 from pathlib import Path
@@ -19,6 +24,7 @@ from softnerf.config import preset, scale_schedule
 from softnerf.data import load_dataset, simulate_dataset
 from softnerf.eval.evaluate import evaluate, markdown_table, sorted_configs, tip_summary
 from softnerf.eval.plots import figure_camera, plot_shapes
+from softnerf.model import SelfModel
 from softnerf.render.mesh import padded_bounds
 from softnerf.train.trainer import train_run
 from softnerf.utils import atomic_write_text, write_json
@@ -38,7 +44,12 @@ def _load(path: Path | None) -> trimesh.Trimesh | None:
 
 
 def shape_figures(
-    dataset: Any, eval_dir: Path, per_config: dict[str, dict[str, float]], out: Path, width: int = 256
+    dataset: Any,
+    eval_dir: Path,
+    per_config: dict[str, dict[str, float]],
+    out: Path,
+    width: int = 256,
+    prefix: str = "",
 ) -> list[str]:
     """OUT/shapes_side.png and OUT/shapes_top.png: ground truth | prediction | overlay for each configuration
     that has a ground-truth mesh (predictions read from EVAL_DIR/meshes/cNNN.ply), worst tip first.
@@ -61,8 +72,8 @@ def shape_figures(
     names = []
     for name, elevation, azimuth, view in SHAPE_VIEWS:
         camera = figure_camera(padded_bounds(corners, 0.05 * extent), width, elevation, azimuth)
-        plot_shapes(rows, camera, Path(out) / name, title=f"predicted vs true shape, {view}")
-        names.append(name)
+        plot_shapes(rows, camera, Path(out) / f"{prefix}{name}", title=f"predicted vs true shape, {view}")
+        names.append(f"{prefix}{name}")
     return names
 
 
@@ -89,6 +100,36 @@ def report_lines(metrics: dict[str, Any], figures: list[str]) -> list[str]:
     return lines
 
 
+SHIPPED = Path(__file__).resolve().parents[2] / "models" / "trunk_fast"
+DEMO_SEED = 1  # not the `fast` dataset's seed 0, whose Halton pool the shipped model was trained on
+
+
+def _shipped_lines(shipped: Path | None, dataset: Any, out: Path, device: str) -> list[str]:
+    """The report's section on the shipped model scored on the demo's held-out settings (its figures as
+    OUT/shipped_shapes_*.png), or one line saying why it is not there."""
+    if shipped is None:
+        return []
+    if not (Path(shipped) / "model.pt").is_file():
+        return [f"(No shipped model at {shipped}: nothing to compare with.)", ""]
+    robot = Path(shipped) / "robot.json"
+    if dataset.robot is None or not robot.is_file() or json.loads(robot.read_text()) != dataset.robot:
+        return [f"(The shipped model {shipped} is of another robot than this dataset: not compared.)", ""]
+    model = SelfModel.load(shipped, device=device)
+    metrics = evaluate(model, dataset, split="test", resolution=128, out=out / "eval_shipped", views=4)
+    figures = shape_figures(dataset, out / "eval_shipped", metrics["per_config"], out, prefix="shipped_")
+    iters = model.meta.get("iterations")
+    return [
+        "## The shipped model on the same held-out settings",
+        "",
+        f"`{shipped}`: the `{model.config.preset}` preset trained for {iters} iterations on the full "
+        "simulated dataset (its card: MODEL_CARD.md). The demo draws its settings with another seed, so "
+        "none of those below was in its training data.",
+        "",
+        *report_lines(metrics, figures),
+        "",
+    ]
+
+
 def demo(
     out: Path = Path("out/demo"),
     configs: int = 24,
@@ -98,6 +139,7 @@ def demo(
     iters: int = 600,
     device: str = "auto",
     overwrite: bool = False,
+    shipped: Path | None = SHIPPED,
 ) -> None:
     """Simulate a small trunk dataset, train SoftNeRF (fast preset, few iterations), evaluate it on the
     held-out configurations and write OUT/report.md with pictures of predicted against true shapes.
@@ -111,6 +153,9 @@ def demo(
         iters: training iterations.
         device: auto, cpu or cuda.
         overwrite: replace an existing OUT.
+        shipped: a trained model of the same robot to score on the same held-out settings beside the
+            short training (default: models/trunk_fast; skipped, saying why, where it is missing or of
+            another robot).
     """
     out = Path(out)
     if out.exists() and any(out.iterdir()):
@@ -120,7 +165,7 @@ def demo(
     t0 = time.perf_counter()
     data = simulate_dataset(
         out / "data", preset="fast", configs=configs, views=views, resolution=resolution,
-        test_configs=test_configs, seed=0,
+        test_configs=test_configs, seed=DEMO_SEED,
     )  # fmt: skip
     t_sim = time.perf_counter() - t0
     cfg = scale_schedule(preset("fast"), iters)
@@ -130,6 +175,7 @@ def demo(
     metrics = evaluate(model, dataset, split="test", resolution=128, out=out / "eval", views=4)
     figures = shape_figures(dataset, out / "eval", metrics["per_config"], out)
     t_eval = time.perf_counter() - t0 - t_sim - t_train
+    beside = _shipped_lines(shipped, dataset, out, device)
     lines = [
         "# SoftNeRF demo report",
         "",
@@ -140,6 +186,7 @@ def demo(
         "",
         *report_lines(metrics, figures),
         "",
+        *beside,
         "A demo-sized run: see docs/results for the full-size numbers.",
     ]
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
