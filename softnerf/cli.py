@@ -154,6 +154,10 @@ def main(argv: list[str] | None = None) -> None:
         # Bad input, or the file system said no: one line naming the file (and field), no traceback.
         print(f"softnerf {name}: error: {error_line(exc)}", file=sys.stderr)
         raise SystemExit(1) from exc
+    except KeyboardInterrupt as exc:  # Ctrl-C, or a stop a command handled (utils.Interrupted: it saved)
+        message = getattr(exc, "message", "interrupted; what was being written was not kept")
+        print(f"softnerf {name}: {message}", file=sys.stderr)
+        raise SystemExit(getattr(exc, "exit_code", 130)) from None
 
 
 if __name__ == "__main__":

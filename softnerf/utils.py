@@ -35,16 +35,56 @@ _fault_hits: dict[str, int] = {}
 
 def fault_point(name: str) -> None:
     """A named point where a test can kill the process: with SOFTNERF_FAULT=NAME the process SIGKILLs
-    itself the first time it gets here, with SOFTNERF_FAULT=NAME@N the N-th time. No-op otherwise."""
+    itself the first time it gets here, with SOFTNERF_FAULT=NAME@N the N-th time, with NAME@N:TERM (or
+    :INT) it sends itself that signal once instead. No-op otherwise."""
     want = os.environ.get(FAULT_ENV)
     if not want:
         return
     target, _, nth = want.partition("@")
     if target != name:
         return
-    _fault_hits[name] = _fault_hits.get(name, 0) + 1
-    if _fault_hits[name] >= (int(nth) if nth else 1):
+    nth, _, sig = nth.partition(":")  # NAME@N:TERM / :INT sends that signal instead (graceful stops)
+    hits = _fault_hits[name] = _fault_hits.get(name, 0) + 1
+    n = int(nth) if nth else 1
+    if sig and hits == n:
+        os.kill(os.getpid(), getattr(signal, f"SIG{sig}"))
+    elif not sig and hits >= n:
         os.kill(os.getpid(), signal.SIGKILL)
+
+
+class Interrupted(KeyboardInterrupt):
+    """A long command stopped by SIGINT or SIGTERM after saving what it had: `exit_code` 130 or 143, and
+    `message`, the one line to print."""
+
+    def __init__(self, signum: int, message: str):
+        super().__init__(message)
+        self.exit_code = 128 + int(signum)
+        self.message = message
+
+
+class StopRequest:
+    """While active (a `with` block in the main thread), SIGINT and SIGTERM set `signum` instead of
+    stopping the process, so that a loop can finish its step and save; a second signal stops at once."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    def __enter__(self) -> StopRequest:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old.clear()
 
 
 # ---------------------------------------------------------------- durable, umask-respecting writes

@@ -22,6 +22,7 @@ import os
 import shutil
 import signal
 import subprocess
+import sys
 import tempfile
 import time
 from contextlib import contextmanager
@@ -923,3 +924,50 @@ def test_threads_zero_takes_the_idle_cores(monkeypatch, tmp_path):
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+def _train_cli(data: Path, run: Path, resume: bool = False) -> None:
+    cfg = run.parent / "cfg.json"
+    _cfg().save(cfg)
+    main(["train", "--data", str(data), "--out", str(run), "--config", str(cfg), "--device", "cpu",
+          "--no-progress", *(["--resume"] if resume else [])])  # fmt: skip
+
+
+def _signalled_child(fault: str, data: Path, run: Path, err: Path) -> None:
+    os.environ["SOFTNERF_FAULT"] = fault
+    with open(err, "w") as fh:
+        os.dup2(fh.fileno(), 2)
+        sys.stderr = fh
+        try:
+            _train_cli(data, run)
+        except SystemExit as exc:
+            fh.flush()
+            os._exit(int(exc.code or 0))
+    os._exit(0)
+
+
+@pytest.mark.parametrize("sig, code", [("TERM", 143), ("INT", 130)])
+def test_sigterm_and_ctrl_c_during_train_save_say_how_to_resume_and_resume_exactly(
+    mini, reference, tmp_path, sig, code
+):
+    """The signal arrives inside step 7 (not a checkpoint step): the step finishes, a checkpoint of
+    iteration 7 is written, one line says how to go on, exit 143 / 130; --resume ends at the weights of
+    the uninterrupted run."""
+    run, err = tmp_path / "run", tmp_path / "err.txt"
+    proc = mp.get_context("fork").Process(
+        target=_signalled_child, args=(f"train.step@7:{sig}", mini, run, err)
+    )
+    proc.start()
+    proc.join(180)
+    assert proc.exitcode == code
+    text = err.read_text()
+    assert "Traceback" not in text
+    line = [x for x in text.splitlines() if x.startswith("softnerf train:")]
+    assert len(line) == 1 and "at iteration 7" in line[0] and "--resume" in line[0], text
+    assert torch.load(run / "checkpoints" / "last.pt", weights_only=True)["iteration"] == 7
+    assert not (run / ".lock").exists()
+    _train_cli(mini, run, resume=True)
+    dataset = load_dataset(mini)
+    np.testing.assert_allclose(
+        _sdf(SelfModel.load(run), dataset), _sdf(SelfModel.load(reference), dataset), atol=1e-4
+    )

@@ -32,6 +32,7 @@ import os
 import pickle
 import re
 import shutil
+import signal
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -59,6 +60,8 @@ from softnerf.train.samplers import (
 )
 from softnerf.train.tensorboard_log import TensorBoardLog, summary_writer_class
 from softnerf.utils import (
+    Interrupted,
+    StopRequest,
     atomic_write,
     atomic_write_text,
     check_writable,
@@ -533,6 +536,13 @@ class Trainer:
             self._trim_log(log_path)
         bar = tqdm(total=total, initial=self.iteration, disable=not self.progress, dynamic_ncols=True)
         acc: list[StepStats] = []
+        with StopRequest() as stop:  # SIGINT / SIGTERM: finish the step, save, then stop (`_interrupted`)
+            self._loop(total, log_path, bar, acc, stop)
+        bar.close()
+        return self._finish()
+
+    def _loop(self, total: int, log_path: Path | None, bar: Any, acc: list, stop: StopRequest) -> None:
+        t = self.tcfg
         while self.iteration < total and not self.stopped():
             t0 = time.perf_counter()  # elapsed counts the steps and the error-map renders
             self.maybe_refresh_error_maps()
@@ -556,7 +566,28 @@ class Trainer:
                     cb(self)
             if self.out is not None and self.iteration % t.checkpoint_every == 0:
                 self.save_checkpoint()
+            if stop.signum is not None:
+                self._interrupted(stop.signum, bar)
+
+    def _interrupted(self, signum: int, bar: Any) -> None:
+        """A stop asked for by SIGINT / SIGTERM after a whole step: the checkpoint of this iteration
+        (unless just written), then `Interrupted` with the line that says how to go on."""
         bar.close()
+        if self.out is None:
+            raise Interrupted(
+                signum, f"interrupted at iteration {self.iteration}; nothing saved (no run folder)"
+            )
+        if self.iteration % self.tcfg.checkpoint_every != 0:
+            self.save_checkpoint()
+        last = self.out / "checkpoints" / "last.pt"
+        raise Interrupted(
+            signum,
+            f"interrupted ({signal.Signals(signum).name}) at iteration {self.iteration}; saved {last}; "
+            f"continue with the same command and --resume",
+        )
+
+    def _finish(self) -> SelfModel:
+        t = self.tcfg
         self.net.eval()
         if self.validations:
             self.model.meta["validation"] = {
