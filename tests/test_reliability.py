@@ -628,18 +628,39 @@ def test_train_killed_at_a_step_resumes_to_the_uninterrupted_run(
     assert not (run / ".lock").exists()
 
 
-def test_truncated_checkpoint_on_resume_is_one_line_offering_the_previous(mini, reference, tmp_path, capsys):
+@pytest.mark.parametrize("damage", ["truncated", "missing"])
+def test_a_damaged_or_missing_last_checkpoint_falls_back_to_the_previous(
+    mini, reference, tmp_path, caplog, damage
+):
+    """--resume with last.pt truncated or gone: it continues from prev.pt, saying so (a truncated one is
+    kept aside, so that no save can rotate it over prev.pt), and ends at the uninterrupted run's weights;
+    with prev.pt unreadable too, one line naming both."""
     run = tmp_path / "run"
     shutil.copytree(reference, run)
-    last = run / "checkpoints" / "last.pt"
-    last.write_bytes(last.read_bytes()[: last.stat().st_size // 2])
+    last, prev = run / "checkpoints" / "last.pt", run / "checkpoints" / "prev.pt"
+    if damage == "truncated":
+        last.write_bytes(last.read_bytes()[: last.stat().st_size // 2])
+    else:
+        last.unlink()
+    with caplog.at_level(logging.WARNING, logger="softnerf"):
+        resumed = train_run(mini, run, _cfg(), device="cpu", resume=True, progress=False)
+    assert f"continuing from {prev} (iteration 8)" in caplog.text
+    assert (run / "checkpoints" / "last.pt.unreadable").exists() == (damage == "truncated")
+    assert resumed.meta["iterations"] == 12 and _log_iters(run) == [2, 4, 6, 8, 10, 12]
+    dataset = load_dataset(mini)
+    np.testing.assert_allclose(_sdf(resumed, dataset), _sdf(SelfModel.load(reference), dataset), atol=1e-4)
+
+
+def test_both_checkpoints_unreadable_is_one_line_naming_both(mini, reference, tmp_path, capsys):
+    run = tmp_path / "run"
+    shutil.copytree(reference, run)
+    for name in ("last.pt", "prev.pt"):
+        path = run / "checkpoints" / name
+        path.write_bytes(path.read_bytes()[:100])
     args = ["train", "--data", str(mini), "--out", str(run), "--config", str(run / "config.json")]
     code, err = _cli([*args, "--resume", "--no-progress"], capsys)
     line = _error_line(err, "train")
-    assert code == 1 and f"{last}: cannot be read" in line and "prev.pt" in line and "iteration 8" in line
-    os.replace(run / "checkpoints" / "prev.pt", last)  # the offered way out works
-    resumed = train_run(mini, run, _cfg(), device="cpu", resume=True, progress=False)
-    assert resumed.meta["iterations"] == 12 and _log_iters(run) == [2, 4, 6, 8, 10, 12]
+    assert code == 1 and "last.pt: cannot be read" in line and "prev.pt cannot be read either" in line
 
 
 class _Planted:
@@ -671,10 +692,7 @@ def test_a_planted_pickle_in_a_checkpoint_is_refused_and_runs_nothing(
     code, err = _cli([*args, "--resume", "--no-progress"], capsys)
     assert code == 1 and not pwned.exists()
     line = _error_line(err, "train")
-    if which == "last.pt":
-        assert f"{run / 'checkpoints' / 'last.pt'}: holds Python objects" in line and "refused" in line
-    else:
-        assert "cannot be read" in line and "prev.pt" in line and "cannot be read either" in line
+    assert f"{run / 'checkpoints' / which}: holds Python objects" in line and "refused" in line
 
 
 def test_resume_refuses_another_config_naming_its_first_difference(mini, reference, tmp_path):

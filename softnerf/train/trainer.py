@@ -713,8 +713,8 @@ def _torch_load(path: Path) -> Any:
 
 
 def _read_checkpoint(ckpt: Path) -> dict[str, Any]:
-    """A training checkpoint's contents; a ValueError naming it, and offering checkpoints/prev.pt, if it
-    cannot be read (truncated, corrupt, not a checkpoint)."""
+    """A training checkpoint's contents; a ValueError naming it if it cannot be read (truncated,
+    corrupt, not a checkpoint); `UnsafeCheckpoint` if it holds objects that could run code."""
     try:
         state = _torch_load(ckpt)
         if not isinstance(state, dict) or not {"model", "optimizer", "iteration"} <= set(state):
@@ -724,15 +724,7 @@ def _read_checkpoint(ckpt: Path) -> dict[str, Any]:
         raise
     except Exception as exc:  # noqa: BLE001 - torch raises many kinds of error on a damaged file
         reason = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-    prev = ckpt.parent / "prev.pt"
-    offer = f"no previous checkpoint ({prev}) to go back to; start a new run"
-    if prev.is_file() and prev != ckpt:
-        try:
-            it = int(_torch_load(prev)["iteration"])
-            offer = f"the previous checkpoint is intact (iteration {it}): `mv {prev} {ckpt}`, then --resume"
-        except Exception:  # noqa: BLE001
-            offer = f"the previous checkpoint {prev} cannot be read either; start a new run"
-    raise ValueError(f"{ckpt}: cannot be read, truncated or corrupt ({reason}); {offer}")
+    raise ValueError(f"{ckpt}: cannot be read, truncated or corrupt ({reason})")
 
 
 def _check_same_dataset(out: Path, data: Path, fingerprint: str) -> None:
@@ -851,13 +843,37 @@ def _prepare_run(
             f"{cfg_path}: the run was made with another config ({diff}); resume with the same options"
         )
     _check_same_dataset(out, data, fingerprint)
-    if not ckpt.exists():
+    prev = ckpt.parent / "prev.pt"
+    if not ckpt.exists() and not prev.exists():
         # killed before its first checkpoint: nothing to lose, start again from iteration 0
         log.warning(
             "%s: no checkpoint yet (the run stopped before its first); starting from iteration 0", out
         )
         return None
-    return _read_checkpoint(ckpt)
+    if not ckpt.exists():  # the next save writes last.pt and leaves prev.pt as it is
+        state = _read_checkpoint(prev)
+        log.warning("%s: missing; continuing from %s (iteration %d)", ckpt, prev, int(state["iteration"]))
+        return state
+    try:
+        return _read_checkpoint(ckpt)
+    except UnsafeCheckpoint:
+        raise
+    except ValueError as exc:
+        if not prev.is_file():
+            raise ValueError(
+                f"{exc}; no previous checkpoint ({prev}) to go back to; start a new run"
+            ) from None
+        try:
+            state = _read_checkpoint(prev)
+        except UnsafeCheckpoint:
+            raise
+        except ValueError:
+            raise ValueError(f"{exc}; {prev} cannot be read either; start a new run") from None
+        aside = ckpt.with_name("last.pt.unreadable")
+        os.replace(ckpt, aside)  # so that the next save cannot rotate it over the good prev.pt
+        log.warning("%s; kept as %s, continuing from %s (iteration %d)", exc, aside.name, prev,
+                    int(state["iteration"]))  # fmt: skip
+        return state
 
 
 def finish_run(trainer: Trainer, dataset: Any) -> SelfModel:
