@@ -33,23 +33,30 @@ FAULT_ENV = "SOFTNERF_FAULT"
 _fault_hits: dict[str, int] = {}
 
 
+# SOFTNERF_FAULT is inert unless this names the test run that arms the hook
+FAULT_ARMED_ENV = "SOFTNERF_FAULT_ARMED"
+
+
 def fault_point(name: str) -> None:
-    """A named point where a test can kill the process: with SOFTNERF_FAULT=NAME the process SIGKILLs
-    itself the first time it gets here, with SOFTNERF_FAULT=NAME@N the N-th time, with NAME@N:TERM (or
-    :INT) it sends itself that signal once instead. No-op otherwise."""
+    """A named point where a test can kill the process. Armed only while SOFTNERF_FAULT_ARMED names a
+    test run (a variable a user would not leave exported by accident): then SOFTNERF_FAULT=NAME makes the
+    process SIGKILL itself the first time it gets here, NAME@N the N-th time, NAME@N:TERM (or :INT) sends
+    that signal once instead; a line on stderr says so first. No-op otherwise."""
     want = os.environ.get(FAULT_ENV)
-    if not want:
+    if not want or not os.environ.get(FAULT_ARMED_ENV):
         return
     target, _, nth = want.partition("@")
     if target != name:
         return
     nth, _, sig = nth.partition(":")  # NAME@N:TERM / :INT sends that signal instead (graceful stops)
+    if (nth and not nth.isdigit()) or (sig and sig not in ("TERM", "INT")):
+        raise ValueError(f"{FAULT_ENV}: expected NAME, NAME@N or NAME@N:TERM / :INT, got {want!r}")
     hits = _fault_hits[name] = _fault_hits.get(name, 0) + 1
     n = int(nth) if nth else 1
-    if sig and hits == n:
-        os.kill(os.getpid(), getattr(signal, f"SIG{sig}"))
-    elif not sig and hits >= n:
-        os.kill(os.getpid(), signal.SIGKILL)
+    if (sig and hits == n) or (not sig and hits >= n):
+        print(f"softnerf: fault injection ({FAULT_ARMED_ENV}={os.environ[FAULT_ARMED_ENV]}): "
+              f"SIG{sig or 'KILL'} at {name} #{hits}", file=sys.stderr, flush=True)  # fmt: skip
+        os.kill(os.getpid(), getattr(signal, f"SIG{sig}") if sig else signal.SIGKILL)
 
 
 class Interrupted(KeyboardInterrupt):

@@ -63,7 +63,7 @@ def _cfg(iters: int = 12):
 
 
 def _child(fault: str, fn, args, kwargs) -> None:
-    os.environ["SOFTNERF_FAULT"] = fault
+    os.environ["SOFTNERF_FAULT"], os.environ["SOFTNERF_FAULT_ARMED"] = fault, "test_reliability"
     # no OpenMP pool to inherit half of across the fork: one thread, also where a training's
     # `train.threads 0` would take the idle cores (on an idle machine, more than one)
     torch.set_num_threads(1)
@@ -952,7 +952,7 @@ def _train_cli(data: Path, run: Path, resume: bool = False) -> None:
 
 
 def _signalled_child(fault: str, data: Path, run: Path, err: Path) -> None:
-    os.environ["SOFTNERF_FAULT"] = fault
+    os.environ["SOFTNERF_FAULT"], os.environ["SOFTNERF_FAULT_ARMED"] = fault, "test_reliability"
     with open(err, "w") as fh:
         os.dup2(fh.fileno(), 2)
         sys.stderr = fh
@@ -989,3 +989,17 @@ def test_sigterm_and_ctrl_c_during_train_save_say_how_to_resume_and_resume_exact
     np.testing.assert_allclose(
         _sdf(SelfModel.load(run), dataset), _sdf(SelfModel.load(reference), dataset), atol=1e-4
     )
+
+
+def test_the_fault_hook_is_dead_unless_a_test_arms_it(monkeypatch, capsys):
+    """SOFTNERF_FAULT left exported does nothing without SOFTNERF_FAULT_ARMED; a malformed value, armed,
+    is one clear error."""
+    from softnerf.utils import fault_point
+
+    monkeypatch.setenv("SOFTNERF_FAULT", "here")
+    monkeypatch.delenv("SOFTNERF_FAULT_ARMED", raising=False)
+    fault_point("here")  # would SIGKILL this very process if it were armed
+    monkeypatch.setenv("SOFTNERF_FAULT", "here@x")
+    monkeypatch.setenv("SOFTNERF_FAULT_ARMED", "test")
+    with pytest.raises(ValueError, match="SOFTNERF_FAULT: expected NAME"):
+        fault_point("here")
