@@ -98,11 +98,20 @@ class FieldConfig:
     # straight canonical trunk before the grid (model.backbone.BackboneWarp); its base pose and length
     # start from the training masks' visual hull
     backbone: bool = False
+    # The warp's map from cables to arcs: the rod's equilibrium with pull-only cables
+    # (model.tendon), a free MLP, or both (the MLP then corrects the rod)
+    backbone_tendons: bool = False
+    backbone_mlp: bool = True
     backbone_segments: int = 6
     backbone_width: int = 64
     backbone_depth: int = 3
 
     def __post_init__(self) -> None:
+        if self.backbone and not (self.backbone_tendons or self.backbone_mlp):
+            raise ValueError(
+                "field.backbone_mlp: False needs field.backbone_tendons: True (nothing would map the "
+                "cables to the backbone)"
+            )
         if not (self.backbone or self.kinematic_concat):
             raise ValueError(
                 "field.kinematic_concat: False needs field.backbone: True (the field would not see the "

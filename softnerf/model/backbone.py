@@ -2,9 +2,10 @@
 canonical trunk before the grid sees it (`field.backbone`).
 
 The centre line is a chain of S constant-curvature arcs, the piecewise-constant-curvature model of
-continuum robots (Webster & Jones, IJRR 2010). An MLP maps the normalised cable lengths to each arc's
-curvature vector (kappa_u, kappa_v) in its own normal plane and to its stretch (bounded,
-`bounded_log_stretch`). Arcs carry their frame without twist, so arc k's frame at arclength s is
+continuum robots (Webster & Jones, IJRR 2010). A map from the normalised cable lengths gives each
+arc's curvature vector (kappa_u, kappa_v) in its own normal plane and its stretch (bounded,
+`bounded_log_stretch`): an MLP, the rod's mechanics (model.tendon, `field.backbone_tendons`), or both,
+the MLP then a residual. Arcs carry their frame without twist, so arc k's frame at arclength s is
 R_k exp(s [omega_k]x), omega_k = (-kappa_v, kappa_u, 0), and its point is R_k (kappa s^2 B(theta),
 s A(theta)) with theta = |kappa| s, A = sin(theta) / theta, B = (1 - cos(theta)) / theta^2 (Rodrigues).
 
@@ -32,6 +33,7 @@ import torch
 from torch import nn
 
 from softnerf.data.cameras import Camera
+from softnerf.model.tendon import TendonMap
 
 _SMALL = 1e-4  # below this theta^2 (or t^2), the series
 # An arc stretches or shrinks by at most MAX_STRETCH: unbounded, an arc the masks hardly constrain (past
@@ -108,17 +110,24 @@ class BackboneWarp(nn.Module):
 
     ROW = 15  # per arc: start point (3), start frame (9, row-major), curvature (2), length (1)
 
-    def __init__(self, mlp: nn.Sequential, segments: int):
+    def __init__(self, mlp: nn.Sequential | None, segments: int, tendons: TendonMap | None = None):
         """mlp: normalised cable lengths (C) -> 3 S numbers (each arc's curvature vector and log-stretch);
-        its last layer is zeroed here, so the warp starts as the identity."""
+        its last layer is zeroed here, so it starts at zero. tendons: the rod's equilibrium
+        (model.tendon), which the MLP then corrects. Without tendons the warp starts as the identity."""
         super().__init__()
+        if mlp is None and tendons is None:
+            raise ValueError("the backbone needs an MLP, tendons or both to map the cables to its arcs")
         self.segments = segments
         self.mlp = mlp
-        last = [m for m in mlp if isinstance(m, nn.Linear)][-1]
-        if last.out_features != 3 * segments:
-            raise ValueError(f"the backbone MLP must output 3 * {segments} numbers, not {last.out_features}")
-        nn.init.zeros_(last.weight)
-        nn.init.zeros_(last.bias)
+        self.tendons = tendons
+        if mlp is not None:
+            last = [m for m in mlp if isinstance(m, nn.Linear)][-1]
+            if last.out_features != 3 * segments:
+                raise ValueError(
+                    f"the backbone MLP must output 3 * {segments} numbers, not {last.out_features}"
+                )
+            nn.init.zeros_(last.weight)
+            nn.init.zeros_(last.bias)
         # the base pose: p_0 and R_0 = R_init exp([r]x); the rest length of each arc, log-parametrised
         self.register_buffer("base_init", torch.zeros(3))
         self.register_buffer("rotation_init", torch.eye(3))
@@ -153,7 +162,11 @@ class BackboneWarp(nn.Module):
         kinematics of the chain), curvature and length. Curvatures are in radians per rest length of
         the whole backbone, so an MLP output of 1 bends a uniform trunk by one radian."""
         B = cables_normalized.shape[0]
-        out = self.mlp(cables_normalized).view(B, self.segments, 3)
+        out = cables_normalized.new_zeros(B, self.segments, 3)
+        if self.tendons is not None:
+            out = out + self.tendons(cables_normalized)
+        if self.mlp is not None:
+            out = out + self.mlp(cables_normalized).view(B, self.segments, 3)
         rest = self.rest_lengths()
         kappa = out[..., :2] / rest.sum()
         lengths = rest * torch.exp(bounded_log_stretch(out[..., 2]))

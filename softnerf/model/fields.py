@@ -16,6 +16,7 @@ from softnerf.config import FieldConfig
 from softnerf.model.activations import Softplus
 from softnerf.model.backbone import BackboneWarp
 from softnerf.model.encoders import make_hash_grid
+from softnerf.model.tendon import TendonMap
 
 INFERENCE_ROWS = 16384  # points per block of a query without autograd (its activations fit in cache)
 
@@ -90,9 +91,12 @@ class KinematicSDFField(nn.Module):
         if cfg.backbone:
             width, depth, segments = cfg.backbone_width, cfg.backbone_depth, cfg.backbone_segments
             dims = [num_cables] + [width] * (depth - 1) + [3 * segments]
-            mlp = _mlp(dims, activation=lambda: nn.Softplus(beta=10))
-            _he_init(mlp)
-            self.backbone = BackboneWarp(mlp, segments)
+            mlp = None
+            if cfg.backbone_mlp:
+                mlp = _mlp(dims, activation=lambda: nn.Softplus(beta=10))
+                _he_init(mlp)
+            tendons = TendonMap(num_cables, segments) if cfg.backbone_tendons else None
+            self.backbone = BackboneWarp(mlp, segments, tendons)
         xyz_dim = 3 if cfg.include_xyz else 0
         in_dim = xyz_dim + self.hash_grid.output_dim + (cfg.kinematic_features if cfg.kinematic_concat else 0)
         s_dims = [in_dim] + [cfg.sdf_width] * (cfg.sdf_depth - 1) + [1 + cfg.geo_features]

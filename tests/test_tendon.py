@@ -1,0 +1,117 @@
+"""The tendon map (model.tendon) against closed forms and a brute-force oracle: one taut cable, a
+slack cable, two opposed cables, the QP's solution against all 2^C active sets, and its gradient."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+
+from softnerf.config import FieldConfig
+from softnerf.model.backbone import BackboneWarp
+from softnerf.model.tendon import CABLE_COMPLIANCE, TendonMap, nonnegative_qp, solve_active
+
+
+def _brute_force(Q: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """The KKT point of min 1/2 l^T Q l - q^T l, l >= 0, by trying every active set."""
+    C = len(q)
+    for k in range(C + 1):
+        for S in itertools.combinations(range(C), k):
+            lam = np.zeros(C)
+            if S:
+                idx = list(S)
+                lam[idx] = np.linalg.solve(Q[np.ix_(idx, idx)], q[idx])
+            if (lam >= -1e-10).all() and (Q @ lam - q >= -1e-9).all():
+                return lam
+    raise AssertionError("no KKT point")
+
+
+@pytest.mark.parametrize("C", [1, 2, 3, 5, 6])
+def test_the_qp_solution_is_the_unique_kkt_point(C):
+    rng = np.random.default_rng(C)
+    for _ in range(20):
+        G = rng.normal(size=(C, C + 2))
+        Q = G @ G.T + 0.05 * np.eye(C)
+        q = rng.normal(size=(4, C))
+        Qt, qt = torch.as_tensor(Q), torch.as_tensor(q)
+        lam = solve_active(Qt, qt, nonnegative_qp(Qt, qt)).numpy()
+        for row in range(4):
+            np.testing.assert_allclose(lam[row], _brute_force(Q, q[row]), atol=1e-8)
+
+
+def _single_arc(C: int) -> TendonMap:
+    m = TendonMap(C, 1).double()
+    with torch.no_grad():
+        m.unloaded.zero_()
+    return m
+
+
+def test_one_taut_cable_bends_the_arc_towards_itself_by_the_closed_form():
+    """One cable, one arc: a . z = d with z = D a lambda gives lambda = d / (a^T D a + tau) and
+    kappa = b w lambda u, e = -h w lambda."""
+    m = _single_arc(1)
+    with torch.no_grad():
+        m.lever.copy_(torch.tensor([[0.3, -0.4]]))
+    x = torch.tensor([[-0.5]], dtype=torch.float64)
+    z = m(x)[0, 0]
+    u, w = m.lever[0], torch.nn.functional.softplus(m.raw_reach[0, 0])
+    b, h, g = m.log_bend.exp()[0], m.log_axial.exp()[0], m.log_gain.exp()[0]
+    d = g * (m.taut_at[0] - x[0, 0])
+    lam = d / (w * w * (b * (u @ u) + h) + CABLE_COMPLIANCE)
+    torch.testing.assert_close(z[:2], b * w * lam * u)
+    torch.testing.assert_close(z[2], -h * w * lam)
+    assert float(z[:2].detach() @ u.detach()) > 0  # towards the cable's side
+
+
+def test_a_slack_cable_leaves_the_unloaded_shape():
+    m = _single_arc(2)
+    with torch.no_grad():
+        m.unloaded.copy_(torch.tensor([[0.1, 0.2, -0.05]]))
+    x = torch.tensor([[0.9, 0.8]], dtype=torch.float64)  # both longer than where they become taut
+    assert float(m.tensions(x).abs().max()) == 0.0
+    torch.testing.assert_close(m(x)[0, 0], m.unloaded[0])
+
+
+def test_two_opposed_cables_pulled_alike_squash_and_an_antagonist_slackens_only_when_paid_out():
+    m = TendonMap(2, 3).double()  # levers at 0 and 180 degrees
+    both = m(torch.tensor([[-0.6, -0.6]], dtype=torch.float64))[0]
+    torch.testing.assert_close(both[:, :2], torch.zeros(3, 2, dtype=torch.float64), atol=1e-6, rtol=0)
+    assert bool((both[:, 2] < 0).all())
+    paid_out = torch.tensor([[-0.6, 1.0]], dtype=torch.float64)  # cable 1 given more than the bend needs
+    held = torch.tensor([[-0.6, 0.0]], dtype=torch.float64)  # cable 1 at the length where it is just taut
+    lam = m.tensions(paid_out)[0]
+    assert lam[0] > 0 and lam[1] == 0  # it goes slack
+    lam = m.tensions(held)[0]
+    assert lam[0] > 0 and lam[1] > 0  # bending towards cable 0 lengthens cable 1's path: it resists
+    bend = [float(m(x)[0, :, 0].sum().detach()) for x in (paid_out, held)]
+    assert bend[0] > bend[1] > 0  # towards cable 0 (at angle 0), less when the antagonist holds
+
+
+def test_the_gradient_is_the_qp_solutions_own():
+    torch.manual_seed(0)
+    m = TendonMap(3, 2).double()
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    x = torch.tensor([[-0.7, 0.2, -0.1], [0.3, -0.9, 0.5]], dtype=torch.float64, requires_grad=True)
+    assert bool((m.tensions(x) > 0).any())
+    names = [n for n, _ in m.named_parameters()]
+    values = [p.detach().clone().requires_grad_() for p in m.parameters()]
+
+    def shape(x, *ps):
+        return torch.func.functional_call(m, dict(zip(names, ps, strict=True)), (x,))
+
+    assert torch.autograd.gradcheck(shape, (x, *values))
+
+
+def test_the_warp_takes_the_tendons_alone_or_with_the_mlp():
+    with pytest.raises(ValueError, match="field.backbone_mlp"):
+        FieldConfig(backbone=True, backbone_mlp=False)
+    with pytest.raises(ValueError, match="MLP, tendons or both"):
+        BackboneWarp(None, 4)
+    warp = BackboneWarp(None, 4, TendonMap(3, 4))
+    rows = warp.kinematics(torch.tensor([[-1.0, 0.0, 1.0]]))
+    assert rows.shape == (1, 4 * BackboneWarp.ROW) and bool(torch.isfinite(rows).all())
+    assert float(rows.view(4, BackboneWarp.ROW)[:, 12:14].abs().max()) > 0  # the pulled cable bends it
