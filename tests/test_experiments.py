@@ -248,6 +248,27 @@ def test_render_command_draws_the_model_next_to_the_frame(reproduction, tiny_dat
     assert exc.value.code == 1
 
 
+def test_render_command_draws_a_model_alone_from_its_scene_box(reproduction, tmp_path, capsys):
+    """Without --data the camera circles the model's scene box; the cables must then be given, and an
+    absurd width is one line, not an allocation."""
+    out, _ = reproduction
+    run = str(out / "runs" / "softnerf")
+    model = SelfModel.load(run)
+    cables = [f"{v:.4f}" for v in model.cable_length_range.mean(axis=1)]
+    png = tmp_path / "alone.png"
+    cli_main(["render", "--run", run, "--out", str(png), "--cables", *cables, "--width", "48",
+              "--what", "mask"])  # fmt: skip
+    with Image.open(png) as im:
+        assert im.size[0] == 48
+        assert np.asarray(im).max() > 0  # the body is in the picture
+    for argv, field in ((["--width", "100000", "--cables", *cables], "--width"), ([], "--cables")):
+        with pytest.raises(SystemExit) as exc:
+            cli_main(["render", "--run", run, "--out", str(tmp_path / "x.png"), *argv])
+        assert exc.value.code == 1
+        assert field in capsys.readouterr().err
+    assert not (tmp_path / "x.png").exists()
+
+
 def test_bench_command_rejects_a_missing_dataset(tmp_path):
     with pytest.raises(SystemExit) as exc:
         cli_main(["bench", "reproduce", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "o"),

@@ -23,9 +23,11 @@ from PIL import Image
 from softnerf.data import Dataset, load_dataset
 from softnerf.data.dataset import check_target, dataset_lock, fsync_tree, move_into_place, recover_target
 from softnerf.eval.evaluate import evaluate as evaluate_model
-from softnerf.eval.plots import model_image, save_png, scaled_camera, side_by_side
+from softnerf.eval.plots import figure_camera, model_image, save_png, scaled_camera, side_by_side
 from softnerf.model import SelfModel
 from softnerf.utils import atomic_write, check_writable, make_temp_dir
+
+MAX_RENDER_WIDTH = 8192  # pixels: a larger image is a mistake (and an allocation of many GB), not a render
 
 log = logging.getLogger(__name__)
 
@@ -213,27 +215,33 @@ def warn_if_extrapolating(model: SelfModel, lengths: np.ndarray) -> bool:
 
 def render(
     run: Path,
-    data: Path,
     out: Path,
+    data: Path | None = None,
     frame: int = 0,
     cables: tuple[float, ...] | None = None,
     what: Literal["rgb", "mask", "depth"] = "rgb",
     width: int | None = None,
+    azimuth: float = -90.0,
+    elevation: float = 20.0,
     compare: bool = False,
     device: str = "auto",
 ) -> None:
-    """Render the model's image from the camera of a dataset frame, for given cable lengths.
+    """Render the model's image for given cable lengths, from a dataset frame's camera or, without
+    --data, from a camera around the model's scene box (--azimuth, --elevation).
 
     Args:
         run: the trained model's run folder (or a model .pt file).
-        data: the dataset folder whose frame gives the camera.
         out: the .png file to write.
+        data: the dataset folder whose frame gives the camera (optional: a model alone needs --cables).
         frame: index of the frame in the dataset's transforms.json (its camera; and its cable lengths
             when --cables is not given).
         cables: cable lengths in metres, one per cable (default: the frame's).
         what: rgb (colour), mask (accumulated opacity) or depth (colour-mapped where the mask > 0.5).
-        width: render at this image width, intrinsics scaled (default: the frame's).
-        compare: put the frame's own image (or mask for --what mask) on the left.
+        width: render at this image width, intrinsics scaled (default: the frame's; 400 without --data).
+        azimuth: without --data: the camera's azimuth around the vertical axis, degrees (-90 looks along
+            +Y at the X-Z plane).
+        elevation: without --data: the camera's elevation above the horizontal, degrees.
+        compare: put the frame's own image (or mask for --what mask) on the left (needs --data).
         device: "auto", "cpu" or "cuda".
     """
 
@@ -242,21 +250,32 @@ def render(
     if out.suffix.lower() != ".png":
         raise ValueError(f"--out: expected a .png file name, got {out}")
     check_writable(out, "file")
-    if not Path(data).exists():
-        raise FileNotFoundError(f"{data}: dataset folder not found")
-    dataset = load_dataset(data)
-    if not 0 <= frame < len(dataset.frames):
-        raise ValueError(
-            f"--frame: {data}/transforms.json has frames 0..{len(dataset.frames) - 1}, got {frame}"
-        )
-    if width is not None and width < 1:
-        raise ValueError(f"--width: must be positive, got {width}")
-    f = dataset.frames[frame]
-    model = SelfModel.load(run, device=device)
+    if width is not None and not 1 <= width <= MAX_RENDER_WIDTH:
+        raise ValueError(f"--width: must be in 1..{MAX_RENDER_WIDTH} pixels, got {width}")
+    if data is None:
+        if cables is None:
+            raise ValueError("--cables: needed without --data (no frame to take them from)")
+        if compare:
+            raise ValueError("--compare: needs --data (the frame's own image)")
+        if not -90.0 <= elevation <= 90.0:
+            raise ValueError(f"--elevation: must be in [-90, 90] degrees, got {elevation}")
+        model = SelfModel.load(run, device=device)
+        camera = figure_camera(model.scene_box, width or 400, elevation, azimuth)
+        f = dataset = None
+    else:
+        if not Path(data).exists():
+            raise FileNotFoundError(f"{data}: dataset folder not found")
+        dataset = load_dataset(data)
+        if not 0 <= frame < len(dataset.frames):
+            raise ValueError(
+                f"--frame: {data}/transforms.json has frames 0..{len(dataset.frames) - 1}, got {frame}"
+            )
+        f = dataset.frames[frame]
+        model = SelfModel.load(run, device=device)
+        camera = f.camera if width is None else scaled_camera(f.camera, width)
     lengths = np.asarray(f.cable_lengths if cables is None else cables, dtype=np.float64)
     if lengths.shape != (model.num_cables,):
         raise ValueError(f"--cables: the model has {model.num_cables} cables, got {len(lengths)} values")
-    camera = f.camera if width is None else scaled_camera(f.camera, width)
     image = model_image(model.render(camera, lengths), what)
     if compare:
         if what == "mask":
