@@ -14,6 +14,7 @@ import math
 import numpy as np
 import pytest
 import torch
+import trimesh
 
 from softnerf.cli import main
 from softnerf.config import tiny
@@ -221,6 +222,33 @@ def test_centerline_from_mesh_matches_the_simulator(tmp_path):
     assert centerline_errors(from_file, shape.centerline)["tip_error_mm"] < 0.2
     with pytest.raises(ValueError, match="does not start at the robot base"):
         centerline_from_mesh(shape.mesh.copy().apply_translation([0.5, 0.0, 0.0]))
+
+
+def test_centerline_from_a_model_mesh_walks_base_to_tip_and_ends_on_the_tip_cap():
+    """A learned mesh is lumpier than the simulator's: on this one (the shipped model, the plan the
+    notebook makes) the march's direction once swung round in the cuts through the tip cap and walked
+    back down the body, and the tip was then looked for sideways, 67 mm from where a 0.1 mm change of
+    the cables put it. The centreline must advance at every step, end on the cap (the surface point
+    farthest along the last direction, near the axis) and hardly move when the cables are rounded."""
+    from pathlib import Path
+
+    model = SelfModel.load(Path(__file__).resolve().parents[1] / "models" / "trunk_fast")
+    cables = np.array([0.1880665479763673, 0.19458863708537358, 0.20035275865326296, 0.19108828980778203])
+    tips = []
+    for c in (cables, np.round(cables, 4)):
+        mesh = model.mesh(c, resolution=96)
+        line = centerline_from_mesh(mesh)
+        steps = np.diff(line, axis=0)
+        assert bool(((steps[1:] * steps[:-1]).sum(axis=1) > 0).all())  # never turns back
+        t = steps[-5:].sum(axis=0) / np.linalg.norm(steps[-5:].sum(axis=0))
+        rel = mesh.vertices - line[-1]
+        ahead = rel @ t
+        lateral = np.linalg.norm(rel - ahead[:, None] * t, axis=1)
+        assert ahead[lateral < 0.01].max() < 0.004  # nothing of the body lies far beyond the tip
+        surface = trimesh.sample.sample_surface_even(mesh, 20000, seed=0)[0]
+        assert np.linalg.norm(surface - line[-1], axis=1).min() < 0.001  # the tip lies on the cap
+        tips.append(line[-1])
+    assert 1e3 * np.linalg.norm(tips[0] - tips[1]) < 5.0
 
 
 def test_load_centerline_files(tmp_path):

@@ -11,6 +11,9 @@ import trimesh
 from trimesh.intersections import mesh_plane
 
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".glb", ".gltf")
+# The march's direction turns by at most this per step: a trunk bends by a few degrees per millimetre,
+# whereas the direction from cuts through a tip cap can swing round and walk back down the body
+_MAX_TURN_COS = float(np.cos(np.radians(20.0)))
 
 
 def check_centerline(
@@ -101,6 +104,8 @@ def centerline_from_mesh(
         if found is None:
             break
         c, r_new, ecc = found
+        if (c - origin) @ t <= 0.0:  # the cut's centroid lies behind: past the tip, cutting its cap
+            break
         origin = c  # a lopsided cut's centroid still lies inside the body: march on from it
         trail.append(c)
         if ecc <= max_eccentricity:
@@ -111,7 +116,14 @@ def centerline_from_mesh(
         path = good if len(recent) >= 2 else trail
         back = next((q for q in reversed(path[:-1]) if np.linalg.norm(path[-1] - q) >= lookback), path[0])
         if np.linalg.norm(path[-1] - back) > 0.5 * step:
-            t = (path[-1] - back) / np.linalg.norm(path[-1] - back)
+            turned = (path[-1] - back) / np.linalg.norm(path[-1] - back)
+            if turned @ t >= _MAX_TURN_COS:  # a sharper turn is a lopsided cut, not the body
+                t = turned
+    # the tip lies ahead of the round cuts' own end: the marching direction may have turned in the
+    # lopsided cuts through the tip cap (it pointed 60 degrees sideways on a model's mesh)
+    back = next((q for q in reversed(good[:-1]) if np.linalg.norm(good[-1] - q) >= lookback), good[0])
+    if np.linalg.norm(good[-1] - back) > 0.5 * step:
+        t = (good[-1] - back) / np.linalg.norm(good[-1] - back)
     tip = _tip_centre(mesh, good[-1], t, r)
     if tip is not None and np.linalg.norm(tip - good[-1]) > 1e-6:
         good.append(tip)
@@ -120,11 +132,16 @@ def centerline_from_mesh(
 
 def _tip_centre(mesh: Any, last: np.ndarray, t: np.ndarray, r: float) -> np.ndarray | None:
     """Centre of the tip face: the area-weighted centroid of the faces around the farthest face ahead of
-    `last` (along t) that faces forward, and that share its normal (a flat end cap)."""
+    `last` (along t) that faces forward, and that share its normal (a flat end cap). Only faces near
+    the axis count (within 2 r + 2 mm of the line from `last` along t): the body's side farther back can
+    face forward too where it bends."""
     centres = np.asarray(mesh.triangles_center)
     normals = np.asarray(mesh.face_normals)
-    ahead = (centres - last) @ t
-    cand = (normals @ t > 0.5) & (ahead > 0) & (np.linalg.norm(centres - last, axis=1) < max(0.05, 10 * r))
+    rel = centres - last
+    ahead = rel @ t
+    lateral = np.linalg.norm(rel - ahead[:, None] * t, axis=1)
+    near = (lateral < 2.0 * r + 0.002) & (np.linalg.norm(rel, axis=1) < max(0.05, 10 * r))
+    cand = (normals @ t > 0.5) & (ahead > 0) & near
     if not cand.any():
         return None
     f = int(np.argmax(np.where(cand, ahead, -np.inf)))
