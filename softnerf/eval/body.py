@@ -2,8 +2,8 @@
 
 Real data has no simulator backbone, so the tip error and the errors along the arclength
 (`softnerf.eval.metrics`) use this, which needs only surface samples of one mesh and the dataset's
-convention that the robot's base sits at the world origin with its rest axis along +X (README, "Dataset
-format"). Definitions also in docs/results/metrics.md.
+convention that the robot's base sits at the world origin with its rest axis along +X (docs/data.md,
+"World frame"). Definitions also in docs/results/metrics.md.
 
 Algorithm (`fit_body`), on n area-weighted surface samples:
 
