@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,7 @@ from softnerf.data import (
     look_at,
     simulate_dataset,
 )
+from softnerf.data.dataset import decode_rgb
 from softnerf.data.raycast import RayCaster, make_backdrop, mask_from_colour, render_mesh, robot_surface
 from softnerf.data.simulate import choose_test_configs, sample_cable_lengths
 
@@ -413,6 +415,138 @@ def test_top_level_lens_terms_are_read_or_refused_as_a_frames_are(tmp_path):
         message = str(info.value)
         assert message.startswith(f"{tf_path}: {expect}") and "\n" not in message, message
         _corrupt(root, lambda tf, top=top: [tf.pop(k) for k in top])
+
+
+def _outside(tmp_path: Path, root: Path, rel: str) -> str:
+    """A copy of the dataset's file `rel` outside the dataset folder; its absolute path."""
+    outside = tmp_path / "elsewhere" / Path(rel).name
+    outside.parent.mkdir(exist_ok=True)
+    outside.write_bytes((root / rel).read_bytes())
+    return str(outside)
+
+
+def _empty_masks(root: Path) -> None:
+    for path in (root / "masks").glob("*.png"):
+        Image.fromarray(np.zeros((16, 16), np.uint8)).save(path)
+
+
+def _translate(i: int, t: float):
+    def edit(tf):
+        tf["frames"][i]["transform_matrix"][0][3] = t
+
+    return edit
+
+
+@pytest.mark.parametrize(
+    "case, field",
+    [
+        ("focal_huge_top", "transforms.json: fl_x: focal length"),
+        ("focal_huge_frame", "frames[1].fl_y: focal length"),
+        ("focal_tiny", "frames[0]: fl_x, fl_y, transform_matrix: the scene_box spans"),
+        ("pose_far", "frames[2].transform_matrix: the camera is"),
+        ("box_tiny", "transforms.json: scene_box: sides"),
+        ("box_huge", "transforms.json: scene_box: sides"),
+        ("duplicate_file", "frames[1].file_path: 'images/c000_v00.png' is also frames[0]'s"),
+        ("duplicate_spelt_otherwise", "frames[4].file_path: './images//c001_v00.png' is also frames[3]'s"),
+        ("absolute_image", "frames[0].file_path: "),
+        ("dotdot_mask", "frames[2].mask_path: '../elsewhere/c000_v02.png' leaves the dataset folder"),
+        ("absolute_depth", "frames[3].depth_file_path: "),
+        ("dotdot_mesh", "configs[0].mesh_path: '../elsewhere/c000.ply' leaves the dataset folder"),
+        ("all_masks_empty", "mask_path: every training mask is empty"),
+    ],
+)
+def test_load_dataset_refuses_absurd_cameras_boxes_duplicates_outside_paths_and_empty_masks(
+    tmp_path, case, field
+):
+    """Data that would train to garbage, or read files outside the dataset, is refused in one line naming
+    the file and the field (docs/reliability.md, "Bad training data")."""
+    root = tmp_path / "ds"
+    _write_standin(root, n_configs=2, n_views=3, size=16)
+    load_dataset(root)  # the intact data loads
+    outside_mask = _outside(tmp_path, root, "masks/c000_v02.png")
+    edits = {
+        "focal_huge_top": lambda tf: tf.update(fl_x=1e308),
+        "focal_huge_frame": _frame(1, fl_y=1e12),
+        "focal_tiny": lambda tf: tf.update(fl_x=1e-6, fl_y=1e-6),
+        "pose_far": _translate(2, 1e300),
+        "box_tiny": lambda tf: tf.update(scene_box=[[0, 0, 0], [1e-9, 1e-9, 1e-9]]),
+        "box_huge": lambda tf: tf.update(scene_box=[[-1e30, -1e30, -1e30], [1e30, 1e30, 1e30]]),
+        "duplicate_file": _frame(1, file_path="images/c000_v00.png"),
+        "duplicate_spelt_otherwise": _frame(4, file_path="./images//c001_v00.png"),
+        "absolute_image": _frame(0, file_path=_outside(tmp_path, root, "images/c000_v00.png")),
+        "dotdot_mask": _frame(2, mask_path=os.path.relpath(outside_mask, root)),
+        "absolute_depth": _frame(3, depth_file_path=_outside(tmp_path, root, "depth/c001_v00.png")),
+        "dotdot_mesh": lambda tf: tf["configs"][0].update(mesh_path="../elsewhere/c000.ply"),
+        "all_masks_empty": lambda tf: _empty_masks(root),
+    }  # fmt: skip
+    _corrupt(root, edits[case])
+    with pytest.raises(DatasetError) as info:
+        load_dataset(root)
+    message = str(info.value)
+    assert field in message and "\n" not in message, message
+    where = str(root) if case == "all_masks_empty" else str(root / "transforms.json")
+    assert message.startswith(where), message
+
+
+def test_outside_paths_are_read_only_when_allowed(tmp_path, monkeypatch):
+    """SOFTNERF_ALLOW_OUTSIDE_PATHS=1 (or allow_outside_paths=True) reads an image named by an absolute
+    path; without it the same transforms.json is refused."""
+    root = tmp_path / "ds"
+    _write_standin(root, n_configs=1, n_views=2, size=16)
+    original = load_dataset(root).load_image(load_dataset(root).frames[0])
+    outside = _outside(tmp_path, root, "images/c000_v00.png")
+    (root / "images" / "c000_v00.png").unlink()
+    _corrupt(root, _frame(0, file_path=outside))
+    monkeypatch.delenv("SOFTNERF_ALLOW_OUTSIDE_PATHS", raising=False)
+    with pytest.raises(DatasetError, match="SOFTNERF_ALLOW_OUTSIDE_PATHS=1"):
+        load_dataset(root)
+    ds = load_dataset(root, allow_outside_paths=True)
+    assert ds.frames[0].image_path == Path(outside)
+    monkeypatch.setenv("SOFTNERF_ALLOW_OUTSIDE_PATHS", "1")
+    ds = load_dataset(root)
+    np.testing.assert_array_equal(ds.load_image(ds.frames[0]), original)
+
+
+def test_a_camera_facing_away_from_the_scene_box_is_a_warning(tmp_path, caplog):
+    root = tmp_path / "ds"
+    _write_standin(root, n_configs=1, n_views=3, size=16)
+
+    def turn_round(tf):  # 180 degrees about the camera's own y axis: it looks away from the robot
+        m = np.array(tf["frames"][1]["transform_matrix"])
+        m[:3, 0], m[:3, 2] = -m[:3, 0], -m[:3, 2]
+        tf["frames"][1]["transform_matrix"] = m.tolist()
+
+    _corrupt(root, turn_round)
+    with caplog.at_level("WARNING", logger="softnerf.data.dataset"):
+        assert len(load_dataset(root).frames) == 3
+    warned = [r.getMessage() for r in caplog.records if "scene_box lies outside the image" in r.getMessage()]
+    assert len(warned) == 1 and "frames[1]" in warned[0] and "1 of 3 cameras" in warned[0], warned
+
+
+def test_16_bit_greyscale_images_are_scaled_to_8_bits_not_white(tmp_path):
+    """A 16-bit greyscale PNG as the RGB image: Pillow's own convert("RGB") clips it at 255 (solid white);
+    it is read as grey v / 257 in all three channels."""
+    root = tmp_path / "ds"
+    _write_standin(root, n_configs=1, n_views=1, size=16)
+    want = np.arange(256, dtype=np.uint8).reshape(16, 16)
+    path = root / "images" / "c000_v00.png"
+    Image.fromarray(want.astype(np.uint16) * 257).save(path)  # 0..65535
+    with Image.open(path) as im:
+        assert im.mode == "I;16" and (np.asarray(im.convert("RGB")) == 255).mean() > 0.99  # Pillow: white
+    ds = load_dataset(root)
+    rgb = ds.load_image(ds.frames[0])
+    assert rgb.shape == (16, 16, 3) and rgb.dtype == np.uint8
+    for c in range(3):
+        np.testing.assert_array_equal(rgb[..., c], want)
+    # 32-bit (I) and float (F) greyscale, as other formats give them: 16-bit values, 8-bit values, 0..1
+    for im in [
+        Image.fromarray(want.astype(np.int32) * 257, mode="I"),
+        Image.fromarray(want.astype(np.int32), mode="I"),
+        Image.fromarray(want.astype(np.float32) / 255, mode="F"),
+    ]:
+        np.testing.assert_array_equal(decode_rgb(im), np.repeat(want[..., None], 3, axis=-1), err_msg=im.mode)
+    with pytest.raises(ValueError, match="out of the 16-bit range"):
+        decode_rgb(Image.fromarray(np.full((2, 2), 70000, np.int32), mode="I"))
 
 
 # ---------------------------------------------------------------- sampling

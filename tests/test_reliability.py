@@ -260,13 +260,32 @@ def _mutate_json(tf: dict, draw, orig_masks) -> tuple[str, Case]:
         st.sampled_from(
             ["focal", "size", "size_other", "principal", "distortion", "cable_high", "cable_low",
              "cable_count", "config_negative", "config_clash", "config_new", "split_val", "split_bad",
-             "scene_box", "length_range", "rotation", "last_row", "no_frames", "duplicate_frame"]
+             "scene_box", "length_range", "rotation", "last_row", "no_frames", "duplicate_frame",
+             "focal_huge", "focal_tiny", "pose_far", "box_extreme", "outside_path"]
         )
     )  # fmt: skip
     if what == "focal":
         key = draw(st.sampled_from(["fl_x", "fl_y"]))
         (frame if scope == "frame" else tf)[key] = draw(st.sampled_from([0, -1.0, -44.7]))
         return "focal <= 0", Case("error", key)
+    if what == "focal_huge":
+        key = draw(st.sampled_from(["fl_x", "fl_y"]))
+        (frame if scope == "frame" else tf)[key] = draw(st.sampled_from([1e308, 1e12]))
+        return "focal > 1e6 x the image", Case("error", key)
+    if what == "focal_tiny":
+        tf["fl_x"] = tf["fl_y"] = draw(st.sampled_from([1e-300, 1e-6]))
+        frame.pop("fl_x", None), frame.pop("fl_y", None)
+        return "focal: the box spans < 1 px", Case("error", "fl_x")
+    if what == "pose_far":
+        frame["transform_matrix"][draw(st.integers(0, 2))][3] = draw(st.sampled_from([1e300, -1e5]))
+        return "camera far from the box", Case("error", "transform_matrix")
+    if what == "box_extreme":
+        tf["scene_box"] = draw(st.sampled_from([[[0, 0, 0], [1e-9] * 3], [[-1e30] * 3, [1e30] * 3]]))
+        return "scene_box tiny or huge", Case("error", "scene_box")
+    if what == "outside_path":
+        key = draw(st.sampled_from(["file_path", "mask_path"]))
+        frame[key] = draw(st.sampled_from(["/etc/passwd", "../../x.png", "images/../../" + frame[key]]))
+        return "path outside the dataset", Case("error", key)
     if what == "size":
         key = draw(st.sampled_from(["w", "h"]))
         (frame if scope == "frame" else tf)[key] = draw(st.sampled_from([0, -2, 32.5]))
@@ -328,7 +347,7 @@ def _mutate_json(tf: dict, draw, orig_masks) -> tuple[str, Case]:
         tf["frames"] = []
         return "no frames", Case("error", "frames")
     frames.append(dict(frame))
-    return "duplicate frame", Case("ok", source={len(frames) - 1: i})
+    return "duplicate frame", Case("error", "file_path")
 
 
 def _mask_png(path: Path, array: np.ndarray, mode: str | None = None) -> None:

@@ -82,6 +82,15 @@ DEPTH_KEYS = ("depth_file_path", "depth_path")  # nerfstudio's name first; forma
 INTRINSIC_KEYS = NERFSTUDIO_INTRINSIC_KEYS
 CABLE_RANGE_TOLERANCE = 1e-6  # metres a frame's cable length may lie outside cable_length_range
 INVERTED_BORDER_SHARE = 0.5  # a mask whose border is more "robot" than this is taken as inverted
+# Sanity bounds on transforms.json (docs/reliability.md "Bad training data"): values past them are a unit
+# or typing mistake, not a camera or a robot.
+MAX_FOCAL_PER_WIDTH = 1e6  # a focal length over 1e6 x the image width (a 0.0001 degree field of view)
+MIN_BOX_PIXELS = 1.0  # the scene box must span at least this many pixels in every camera that faces it
+MAX_CAMERA_DISTANCE = 1000.0  # camera centres within this many scene-box diagonals of the box's centre
+SCENE_BOX_SIZE_RANGE = (1e-4, 1e3)  # metres, each side of the scene box
+# file_path / mask_path / depth_file_path / mesh_path absolute or leaving the dataset folder (..): refused
+# unless this is "1" (or `load_dataset(..., allow_outside_paths=True)`)
+ALLOW_OUTSIDE_ENV = "SOFTNERF_ALLOW_OUTSIDE_PATHS"
 
 
 class DatasetError(ValueError):
@@ -164,8 +173,8 @@ class Dataset:
         return [f for f in self.frames if f.config == config]
 
     def load_image(self, frame: Frame) -> np.ndarray:
-        """The frame's RGB image, (H, W, 3) uint8."""
-        rgb = _read_image(frame.image_path, "file_path", lambda im: np.asarray(im.convert("RGB")))
+        """The frame's RGB image, (H, W, 3) uint8 (`decode_rgb`: 16-bit and float greyscale scaled)."""
+        rgb = _read_image(frame.image_path, "file_path", decode_rgb)
         _check_shape(rgb.shape[:2], frame.camera, frame.image_path, "file_path")
         return rgb
 
@@ -249,6 +258,31 @@ def _read_image(path: Path, key: str, decode: Any) -> Any:
         raise DatasetError(f"{path}: {key}: is a folder, not an image") from None
     except Exception as exc:  # noqa: BLE001 - OSError, SyntaxError, zlib.error, DecompressionBombError...
         raise DatasetError(f"{path}: {key}: cannot read the image ({type(exc).__name__}: {exc})") from None
+
+
+_SIXTEEN_BIT_MODES = ("I;16", "I;16B", "I;16L", "I;16N")
+
+
+def decode_rgb(im: Image.Image) -> np.ndarray:
+    """An image -> (H, W, 3) uint8 RGB. Pillow's own `convert("RGB")` clips 16-bit (mode I;16) and 32-bit
+    (I) greyscale at 255, which turns a 16-bit photo solid white: here 16-bit values are scaled to 8 bits
+    (v / 257, rounded), as is mode I when it holds values above 255 (else it is taken as 8-bit values);
+    a float image (F) is taken as 0..1 when its maximum is at most 1, else as 0..255."""
+    if im.mode in _SIXTEEN_BIT_MODES or im.mode == "I":
+        a = np.asarray(im).astype(np.int64)
+        lo, hi = int(a.min(initial=0)), int(a.max(initial=0))
+        if lo < 0 or hi > 65535:
+            raise ValueError(f"{im.mode} values {lo}..{hi} out of the 16-bit range")
+        grey = np.rint(a / 257.0) if im.mode in _SIXTEEN_BIT_MODES or hi > 255 else a
+    elif im.mode == "F":
+        f = np.asarray(im, dtype=np.float64)
+        if not np.all(np.isfinite(f)):
+            raise ValueError("float image holds NaN or inf")
+        grey = np.rint(f * 255.0) if f.max(initial=0.0) <= 1.0 else np.rint(f)
+    else:
+        return np.asarray(im.convert("RGB"))
+    grey = np.clip(grey, 0, 255).astype(np.uint8)
+    return np.repeat(grey[..., None], 3, axis=-1)
 
 
 def decode_mask(im: Image.Image, where: str) -> np.ndarray:
@@ -392,6 +426,15 @@ def _check_intrinsics(rec: dict[str, Any], defaults: dict[str, Any], where: str,
             raise DatasetError(f"{at}: focal length must be positive, got {value!r}")
         if key in ("w", "h") and (value != int(value) or value < 1):
             raise DatasetError(f"{at}: image size must be a positive integer, got {value!r}")
+    for key, size_key in (("fl_x", "w"), ("fl_y", "h")):
+        value = rec.get(key, defaults.get(key))
+        size = rec.get(size_key, defaults.get(size_key))
+        if _is_number(value) and _is_number(size) and value > MAX_FOCAL_PER_WIDTH * size:
+            at = f"{where}.{key}" if key in rec else f"{tf_path}: {key}"
+            raise DatasetError(
+                f"{at}: focal length {value:.6g} px is over {MAX_FOCAL_PER_WIDTH:g} x the image size "
+                f"({size_key} = {size:g}); focal lengths are in pixels"
+            )
     model = rec.get("camera_model", defaults.get("camera_model", "OPENCV"))
     if not isinstance(model, str):
         at = f"{where}.camera_model" if "camera_model" in rec else f"{tf_path}: camera_model"
@@ -411,7 +454,9 @@ def camera_error_at(exc: ValueError, tf_path: Path, where: str) -> str:
     return f"{where}.{message}"
 
 
-def _relative_path(rec: dict[str, Any], key: str, where: str, required: bool) -> str | None:
+def _relative_path(
+    rec: dict[str, Any], key: str, where: str, required: bool, allow_outside: bool = False
+) -> str | None:
     value = rec.get(key)
     if value is None or (value == "" and not required):
         if required:
@@ -419,21 +464,52 @@ def _relative_path(rec: dict[str, Any], key: str, where: str, required: bool) ->
         return None
     if not isinstance(value, str) or not value:
         raise DatasetError(f"{where}.{key}: expected a file path (a non-empty string), got {value!r:.80}")
+    if not allow_outside:
+        check_inside(value, f"{where}.{key}")
     return value
 
 
-def load_dataset(root: str | os.PathLike[str], check_images: bool = True) -> Dataset:
+def outside_paths_allowed(allow: bool | None = None) -> bool:
+    """`allow`, or where it is None whether SOFTNERF_ALLOW_OUTSIDE_PATHS is "1" (or "true", "yes")."""
+    if allow is not None:
+        return bool(allow)
+    return os.environ.get(ALLOW_OUTSIDE_ENV, "").strip().lower() in ("1", "true", "yes")
+
+
+def check_inside(value: str, where: str) -> None:
+    """Refuse a dataset path (`value`, as written in transforms.json) that is absolute or leaves the
+    dataset folder through `..`: a transforms.json from elsewhere must not make a command read, or show,
+    any file the user can read. Checked on the text (a symlink inside the folder is followed)."""
+    if os.path.isabs(value):
+        why = "is an absolute path"
+    elif os.path.normpath(value).split(os.sep)[0] == os.pardir:
+        why = "leaves the dataset folder (..)"
+    else:
+        return
+    raise DatasetError(
+        f"{where}: {value!r:.120} {why}; paths are relative to the dataset folder "
+        f"(set {ALLOW_OUTSIDE_ENV}=1 to read files outside it)"
+    )
+
+
+def load_dataset(
+    root: str | os.PathLike[str], check_images: bool = True, allow_outside_paths: bool | None = None
+) -> Dataset:
     """Read and check a dataset folder.
 
     Args:
         root: the folder holding transforms.json.
         check_images: also check that every image and mask exists and has the camera's size (reads
-            PNG headers only).
+            PNG headers only), and that not every training mask is empty (decodes masks until one holds
+            a robot pixel: usually the first).
+        allow_outside_paths: read files that transforms.json names outside the folder (absolute paths,
+            `..`); None: only when SOFTNERF_ALLOW_OUTSIDE_PATHS=1.
 
     Raises:
         DatasetError: anything missing or inconsistent; the message names the file and the field.
     """
     root = Path(root)
+    allow_outside = outside_paths_allowed(allow_outside_paths)
     tf_path = root / "transforms.json"
     if not tf_path.is_file():
         backups = leftover_temps(root, (".old",))
@@ -460,14 +536,22 @@ def load_dataset(root: str | os.PathLike[str], check_images: bool = True) -> Dat
             raise DatasetError(f"{tf_path}: cable_names: expected a non-empty list of strings")
         n_cables = len(names)
 
+    image_of: dict[str, int] = {}  # normalised file_path -> the first frame that has it
     for i, rec in enumerate(raw_frames):
         where = f"{tf_path}: frames[{i}]"
         if not isinstance(rec, dict):
             raise DatasetError(f"{where}: expected a JSON object")
-        file_rel = _relative_path(rec, "file_path", where, required=True)
-        mask_rel = _relative_path(rec, "mask_path", where, required=False)
+        file_rel = _relative_path(rec, "file_path", where, required=True, allow_outside=allow_outside)
+        assert file_rel is not None
+        mask_rel = _relative_path(rec, "mask_path", where, required=False, allow_outside=allow_outside)
         depth_key = next((k for k in DEPTH_KEYS if k in rec), DEPTH_KEYS[0])
-        depth_rel = _relative_path(rec, depth_key, where, required=False)
+        depth_rel = _relative_path(rec, depth_key, where, required=False, allow_outside=allow_outside)
+        first = image_of.setdefault(os.path.normpath(file_rel), i)
+        if first != i:
+            raise DatasetError(
+                f"{where}.file_path: {file_rel!r:.120} is also frames[{first}]'s file_path; one image "
+                "cannot be two frames (give each its own file)"
+            )
         _check_intrinsics(rec, defaults, where, tf_path)
         try:
             camera = Camera.from_dict(rec, defaults)
@@ -545,13 +629,103 @@ def load_dataset(root: str | os.PathLike[str], check_images: bool = True) -> Dat
         raise DatasetError(
             f"{tf_path}: scene_box: max corner must exceed min corner, got {scene_box.tolist()}"
         )
+    sides = scene_box[1] - scene_box[0]
+    lo, hi = SCENE_BOX_SIZE_RANGE
+    if sides.min() < lo or sides.max() > hi or not np.all(np.isfinite(sides)):
+        raise DatasetError(
+            f"{tf_path}: scene_box: sides {np.array2string(sides, precision=4)} m; each must lie in "
+            f"[{lo:g}, {hi:g}] m (metres, around the robot)"
+        )
+    _check_cameras_see_box(frames, scene_box, tf_path)
 
-    _check_meta(meta, tf_path)
+    _check_meta(meta, tf_path, allow_outside)
+    if check_images:
+        _check_some_mask_has_robot(root, frames)
     robot_path = root / "robot.json"
     robot = read_json(robot_path) if robot_path.is_file() else None
     if robot is not None and not isinstance(robot, dict):
         raise DatasetError(f"{robot_path}: top level must be a JSON object")
     return Dataset(root, frames, cable_names, length_range, scene_box, robot, meta)
+
+
+def _box_in_camera(camera: Camera, corners: np.ndarray) -> tuple[float, bool] | None:
+    """How the 8 `corners` of the scene box project (pinhole, lens distortion left out): (the larger side
+    of their bounding box in pixels, whether it overlaps the image): (inf, False) when the whole box lies
+    behind the camera, None when only some corners do (it sits in or next to the box, which then fills
+    much of the view)."""
+    rot, eye = camera.c2w[:3, :3], camera.c2w[:3, 3]
+    local = (corners - eye) @ rot  # camera frame, OpenGL axes: it looks along -Z
+    depth = -local[:, 2]
+    if np.all(depth <= 0):
+        return float("inf"), False
+    if np.any(depth <= 0):
+        return None
+    u = camera.cx + camera.fx * local[:, 0] / depth
+    v = camera.cy - camera.fy * local[:, 1] / depth
+    span = float(max(np.ptp(u), np.ptp(v)))
+    overlaps = u.max() >= 0 and u.min() <= camera.width and v.max() >= 0 and v.min() <= camera.height
+    return span, bool(overlaps)
+
+
+def _check_cameras_see_box(frames: list[Frame], box: np.ndarray, tf_path: Path) -> None:
+    """Every camera against the scene box: its centre within MAX_CAMERA_DISTANCE box diagonals of the
+    box's centre, and the box at least MIN_BOX_PIXELS across in its image (else a focal length or a pose
+    in the wrong units): errors. A camera whose image misses the box entirely still trains (its rays see
+    background only): one warning for all such frames."""
+    centre, diagonal = box.mean(axis=0), float(np.linalg.norm(box[1] - box[0]))
+    corners = np.array([[box[i][0], box[j][1], box[k][2]] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+    blind: list[int] = []
+    for f in frames:
+        where = f"{tf_path}: frames[{f.index}]"
+        offset = np.abs(f.camera.c2w[:3, 3] - centre)
+        scale = float(offset.max())
+        distance = scale * float(np.linalg.norm(offset / scale)) if scale > 0 else 0.0  # no overflow
+        if not distance <= MAX_CAMERA_DISTANCE * diagonal:
+            raise DatasetError(
+                f"{where}.transform_matrix: the camera is {distance:.4g} m from the scene_box's centre, over "
+                f"{MAX_CAMERA_DISTANCE:g} x the box's diagonal ({diagonal:.4g} m); poses and scene_box are "
+                "in metres"
+            )
+        seen = _box_in_camera(f.camera, corners)
+        if seen is None:
+            continue
+        span, overlaps = seen
+        if span < MIN_BOX_PIXELS:
+            raise DatasetError(
+                f"{where}: fl_x, fl_y, transform_matrix: the scene_box spans {span:.3g} px of the "
+                f"{f.camera.width}x{f.camera.height} image (focal {f.camera.fx:.4g} px, {distance:.4g} m "
+                f"away); the camera cannot see the robot"
+            )
+        if not overlaps:
+            blind.append(f.index)
+    if blind:
+        log.warning(
+            "%s: frames%s: the scene_box lies outside the image of %d of %d cameras; those views show "
+            "background only (check transform_matrix and scene_box)",
+            tf_path, blind[:8], len(blind), len(frames),
+        )  # fmt: skip
+
+
+def _check_some_mask_has_robot(root: Path, frames: list[Frame]) -> None:
+    """Refuse a dataset whose training masks are all empty (not one robot pixel): training on it learns
+    nothing. Decodes masks in order until one holds the robot (usually the first); a mask that cannot be
+    decoded is left to the reader that needs it, which names it."""
+    train = [f for f in frames if f.split == "train" and f.mask_path is not None]
+    if not train:
+        return
+    for f in train:
+        path = f.mask_path
+        assert path is not None
+        try:
+            mask = _read_image(path, "mask_path", lambda im, p=path: decode_mask(im, f"{p}: mask_path"))
+        except DatasetError:
+            return
+        if mask.any():
+            return
+    raise DatasetError(
+        f"{root}: mask_path: every training mask is empty ({len(train)} masks, e.g. {train[0].mask_path}, "
+        "hold no robot pixel); masks must hold robot = 255 (or 1), background = 0"
+    )
 
 
 def _check_in_range(frame: Frame, length_range: np.ndarray, names: list[str], tf_path: Path) -> None:
@@ -568,7 +742,7 @@ def _check_in_range(frame: Frame, length_range: np.ndarray, names: list[str], tf
         )
 
 
-def _check_meta(meta: dict[str, Any], tf_path: Path) -> None:
+def _check_meta(meta: dict[str, Any], tf_path: Path, allow_outside: bool = False) -> None:
     """The optional top-level fields the readers use later (configs, depth_unit_scale_factor)."""
     if "configs" in meta:
         configs = meta["configs"]
@@ -583,6 +757,8 @@ def _check_meta(meta: dict[str, Any], tf_path: Path) -> None:
             mesh = record.get("mesh_path")
             if mesh is not None and not isinstance(mesh, str):
                 raise DatasetError(f"{tf_path}: configs[{i}].mesh_path: expected a string ({mesh!r:.80})")
+            if mesh and not allow_outside:
+                check_inside(mesh, f"{tf_path}: configs[{i}].mesh_path")
     if "depth_unit_scale_factor" in meta:
         scale = meta["depth_unit_scale_factor"]
         if not _is_number(scale) or not np.isfinite(scale) or scale <= 0:
