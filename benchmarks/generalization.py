@@ -35,12 +35,16 @@ from pathlib import Path
 
 import numpy as np
 
-from softnerf.data.dataset import load_dataset
-from softnerf.eval.metrics import WRONG_DIRECTION_DEG
-from softnerf.eval.report import command_line, git_state, machine_info
-from softnerf.robot import TrunkSpec
-from softnerf.tasks import cable_coverage
-from softnerf.utils import write_json
+# this checkout's package, not whichever the environment has installed: a benchmark run from a worktree
+# of another commit must record (and, in its subprocesses, run) that commit's code
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from softnerf.data.dataset import load_dataset  # noqa: E402
+from softnerf.eval.metrics import WRONG_DIRECTION_DEG  # noqa: E402
+from softnerf.eval.report import command_line, git_state, machine_info  # noqa: E402
+from softnerf.robot import TrunkSpec  # noqa: E402
+from softnerf.tasks import cable_coverage  # noqa: E402
+from softnerf.utils import write_json  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 ROBOTS = ROOT / "examples" / "robots"
