@@ -189,8 +189,9 @@ def atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     `write.NAME` (see `fault_point`) sits between the write and the rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if path.is_dir():
+    if path.is_dir() and not path.is_symlink():
         raise IsADirectoryError(errno.EISDIR, "is a folder, not a file", str(path))
+    check_not_special(path)
     mode = default_file_mode(path)
     for _ in range(100):
         tmp = temp_name(path)
@@ -222,11 +223,59 @@ def atomic_write_text(path: Path, text: str) -> None:
     atomic_write(path, lambda p: p.write_text(text))
 
 
+_SPECIAL_FILES = (
+    (stat.S_ISLNK, "is a symbolic link"),
+    (stat.S_ISFIFO, "is a FIFO (named pipe)"),
+    (stat.S_ISCHR, "is a character device"),
+    (stat.S_ISBLK, "is a block device"),
+    (stat.S_ISSOCK, "is a socket"),
+)
+
+
+class NotRegularFileError(FileExistsError):
+    """An output path that exists as a symlink, FIFO, device or socket: never written through or
+    replaced."""
+
+
+def check_not_special(path: Path) -> None:
+    """Refuse an output file `path` that exists as anything but a regular file or a folder: a symbolic
+    link (dangling or not: writing would replace the link, or go wherever it points), a FIFO (a write
+    would block), a character or block device (as root, `--json /dev/full` would replace the device
+    node) or a socket. One `NotRegularFileError` naming the path."""
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        return
+    except NotADirectoryError:
+        return  # a parent is a file: said by the callers, which name that parent
+    for test, what in _SPECIAL_FILES:
+        if test(mode):
+            raise NotRegularFileError(
+                errno.EEXIST, f"{what}, not a regular file; refusing to write to it (give a new file name)",
+                str(path),
+            )  # fmt: skip
+
+
+def check_output_file(path: Path, overwrite: bool = False, flag: str = "--out") -> None:
+    """Before any long work: `path`, a file a command will write, is not a folder, symlink, FIFO or
+    device (`check_not_special`), does not exist unless `overwrite` (`flag` names the option, and
+    `--overwrite` the way out) and can be written (`check_writable`)."""
+    path = Path(path)
+    check_not_special(path)
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, f"{flag} is a folder; give a file name", str(path))
+    if path.exists() and not overwrite:
+        raise FileExistsError(errno.EEXIST, f"{flag} exists; pass --overwrite to replace it", str(path))
+    check_writable(path, "file")
+
+
 def check_writable(path: Path, kind: Literal["file", "folder"] = "file") -> None:
     """Fail now, naming the path, if `path` (a file to write, or a folder to write into) cannot be
-    written: before any long work. Creates missing parent folders (a folder `path` itself too)."""
+    written: before any long work. A file that exists as a symlink, FIFO, device or socket is refused
+    (`check_not_special`). Creates missing parent folders (a folder `path` itself too)."""
     path = Path(path)
     if kind == "file":
+        check_not_special(path)
         if path.is_dir():
             raise IsADirectoryError(errno.EISDIR, "is a folder; give a file name", str(path))
         folder = path.parent

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import errno
 import time
 from pathlib import Path
 from typing import Annotated
@@ -14,7 +13,7 @@ from softnerf.data.dataset import load_dataset
 from softnerf.data.settings import halton_settings, uniform_settings
 from softnerf.data.simulate import SimulateConfig, simulate_dataset
 from softnerf.robot import TrunkSpec
-from softnerf.utils import atomic_write_text
+from softnerf.utils import atomic_write_text, check_output_file
 
 
 def simulate(config: Annotated[SimulateConfig, tyro.conf.arg(name="")]) -> None:
@@ -73,9 +72,6 @@ def capture_plan(
         print(text, end="")
         return
     out = Path(out)
-    if out.is_symlink() or (out.exists() and not out.is_file()):
-        raise ValueError(f"{out}: out: not a regular file; give a new file name")
-    if out.exists() and not overwrite:
-        raise FileExistsError(errno.EEXIST, "exists; pass --overwrite to replace it", str(out))
+    check_output_file(out, overwrite)
     atomic_write_text(out, text)
     print(f"wrote {out}: {settings} settings to film{f' and {test} to hold out' if test else ''}")
