@@ -258,12 +258,12 @@ def check_not_special(path: Path) -> None:
 
 def check_output_file(path: Path, overwrite: bool = False, flag: str = "--out") -> None:
     """Before any long work: `path`, a file a command will write, is not a folder, symlink, FIFO or
-    device (`check_not_special`), does not exist unless `overwrite` (`flag` names the option, and
-    `--overwrite` the way out) and can be written (`check_writable`)."""
+    device (`check_not_special`), does not exist unless `overwrite` (the refusal names the option `flag`
+    and `--overwrite`, the way out) and can be written (`check_writable`)."""
     path = Path(path)
     check_not_special(path)
     if path.is_dir():
-        raise IsADirectoryError(errno.EISDIR, f"{flag} is a folder; give a file name", str(path))
+        raise IsADirectoryError(errno.EISDIR, "is a folder; give a file name", str(path))
     if path.exists() and not overwrite:
         raise FileExistsError(errno.EEXIST, f"{flag} exists; pass --overwrite to replace it", str(path))
     check_writable(path, "file")

@@ -108,6 +108,6 @@ def test_check_output_file_refuses_an_existing_file_without_overwrite(tmp_path):
     with pytest.raises(FileExistsError, match="--json exists; pass --overwrite"):
         check_output_file(out, flag="--json")
     check_output_file(out, overwrite=True)
-    with pytest.raises(IsADirectoryError, match="--json is a folder"):
+    with pytest.raises(IsADirectoryError, match="is a folder; give a file name"):
         check_output_file(tmp_path, overwrite=True, flag="--json")
     assert out.read_text() == "mine"
