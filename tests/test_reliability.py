@@ -835,6 +835,38 @@ def test_plan_checks_its_outputs_before_planning(reference, tmp_path, capsys):
         assert time.perf_counter() - start < 5  # refused at once, not after planning
 
 
+def test_plan_and_damage_detect_never_replace_an_output_without_overwrite(mini, reference, tmp_path, capsys):
+    """`plan --json FILE` onto an existing file (or with FILE.png, its default figure, existing) and
+    `damage detect --out` onto an existing file or a symlink are refused in one line before any work,
+    the files untouched; --overwrite replaces them."""
+    mine = tmp_path / "mine.json"
+    mine.write_text("not a plan")
+    picture = tmp_path / "new.png"
+    picture.write_text("not a figure")
+    link = tmp_path / "link.json"
+    link.symlink_to(mine)
+    plan = ["plan", "--run", str(reference), "--target-cables", "0.18", "0.19", "0.2", "0.19"]
+    detect = ["damage", "detect", "--run", str(reference), "--data", str(mini), "--reference", str(mini)]
+    start = time.perf_counter()
+    cases = [
+        ([*plan, "--json", str(mine)], "plan", f"{mine}: --json exists; pass --overwrite"),
+        ([*plan, "--json", str(tmp_path / "new.json")], "plan", f"{picture}: --figure exists; pass"),
+        ([*plan, "--json", str(link), "--overwrite"], "plan", f"{link}: is a symbolic link"),
+        ([*detect, "--out", str(mine)], "damage", f"{mine}: --out exists; pass --overwrite"),
+        ([*detect, "--out", str(link), "--overwrite"], "damage", f"{link}: is a symbolic link"),
+        ([*detect, "--out", str(tmp_path)], "damage", f"{tmp_path}: is a folder"),
+    ]
+    for args, command, want in cases:
+        code, err = _cli(args, capsys)
+        assert code == 1 and want in _error_line(err, command), err
+    assert time.perf_counter() - start < 10  # refused at once, before planning or detection
+    assert mine.read_text() == "not a plan" and picture.read_text() == "not a figure" and link.is_symlink()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link.json", "mine.json", "new.png"]
+    quick = ["--views", "1", "--max-configs", "1", "--downsample", "8", "--mesh-configs", "0"]
+    main([*detect, "--out", str(mine), "--overwrite", *quick, "--no-progress", "--device", "cpu"])
+    assert "frames" in json.loads(mine.read_text())
+
+
 # ---------------------------------------------------------------- eval and mesh
 @pytest.fixture(scope="module")
 def no_meshes(mini, tmp_path_factory) -> Path:

@@ -27,7 +27,7 @@ from softnerf.tasks.damage import (
     shape_metrics,
     stored_reference,
 )
-from softnerf.utils import atomic_write_text, json_ready, write_json
+from softnerf.utils import atomic_write_text, check_output_file, json_ready, write_json
 
 
 def simulated_like(
@@ -269,8 +269,8 @@ def damage_command(
         action: detect, recover or scenario.
         run: the trained model's run folder (or model .pt file).
         data: detect/recover: the new observations; scenario: the intact dataset of the run.
-        out: detect: the report JSON (optional); recover: the recovered run folder (required);
-            scenario: its folder (default RUN/damage_scenario).
+        out: detect: the report JSON (optional; refused if it exists, unless --overwrite); recover: the
+            recovered run folder (required); scenario: its folder (default RUN/damage_scenario).
         iters: recovery iterations.
         eval_every: iterations between held-out evaluations during recovery.
         threshold: damage is declared when the ratio exceeds this: the larger of the excess and missing
@@ -293,7 +293,7 @@ def damage_command(
         configs: scenario: configurations of the simulated datasets (default: as the intact one).
         resolution: scenario: image size of the simulated datasets (default: as the intact one).
         seed: scenario: seed of the new datasets; recover: of the held-out choice and the data order.
-        overwrite: recover: replace a non-empty OUT.
+        overwrite: detect: replace an existing OUT; recover: replace a non-empty OUT.
         device: "auto", "cpu" or "cuda".
         progress: show progress bars.
     """
@@ -311,6 +311,8 @@ def damage_command(
         print(scenario_markdown(report))
         print(f"wrote {target / 'scenario.json'} and {target / 'scenario.md'}")
         return
+    if action == "detect" and out is not None:
+        check_output_file(Path(out), overwrite)  # before the model is loaded and detection runs
     model = SelfModel.load(run, device=device)
     dataset = load_dataset(data)
     ref: Any = None

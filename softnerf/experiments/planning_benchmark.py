@@ -33,7 +33,7 @@ from softnerf.tasks.planning import (
     plan,
     query_points,
 )
-from softnerf.utils import atomic_write, atomic_write_text, check_writable, setup_cpu, write_json
+from softnerf.utils import atomic_write, atomic_write_text, check_output_file, setup_cpu, write_json
 
 
 class Simulator:
@@ -354,6 +354,7 @@ def plan_command(
     figure: Path | None = None,
     robot: Path | None = None,
     check: bool = True,
+    overwrite: bool = False,
     device: str = "auto",
     config: Annotated[PlanConfig, tyro.conf.arg(name="")],
 ) -> None:
@@ -367,10 +368,13 @@ def plan_command(
         target_centerline: the target as a file: a (K, 3) .npy, a .csv of x,y,z rows (metres), or a mesh
             (.ply, .obj, .stl, .off) whose centreline is taken by slicing.
         json: write the plan here (cable_lengths, sdf_sum, score, seconds, history; with the simulator
-            tip_error_mm, mean_centerline_error_mm, max_centerline_error_mm).
-        figure: write a Fig. 6-like picture here (default: next to --json, .png).
+            tip_error_mm, mean_centerline_error_mm, max_centerline_error_mm); refused if it exists,
+            unless --overwrite.
+        figure: write a Fig. 6-like picture here (default: next to --json, .png); refused if it
+            exists, unless --overwrite.
         robot: the robot.json of the simulated robot (default: the one of the run's dataset).
         check: simulate the planned cable lengths and measure the achieved shape (needs the robot).
+        overwrite: replace an existing --json / --figure.
         device: "auto", "cpu" or "cuda".
         config: the planner's settings (`PlanConfig`).
     """
@@ -379,9 +383,9 @@ def plan_command(
         raise ValueError("give exactly one target: --target-cables L1 L2 ... or --target-centerline FILE")
     if figure is None and json is not None:
         figure = Path(json).with_suffix(".png")
-    for output in (json, figure):  # before the planning, not after it
+    for output, flag in ((json, "--json"), (figure, "--figure")):  # before the planning, not after it
         if output is not None:
-            check_writable(Path(output), "file")
+            check_output_file(Path(output), overwrite, flag)
     model = SelfModel.load(run, device=device)
     spec = robot_spec(run, robot)
     target_info: dict[str, Any] = {}
