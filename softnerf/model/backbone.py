@@ -180,6 +180,20 @@ class BackboneWarp(nn.Module):
             rot = rot @ rotation_matrix(omega)
         return torch.cat(rows, dim=-1)
 
+    def centerline(self, cables_normalized: torch.Tensor, per_arc: int = 8) -> torch.Tensor:
+        """(B, C) -> points (B, S * per_arc + 1, 3) along the centre line, base to tip (normalised frame)."""
+        B = cables_normalized.shape[0]
+        rows = self.kinematics(cables_normalized).view(B, self.segments, self.ROW)
+        points = [rows[:, 0, :3]]
+        frac = torch.arange(1, per_arc + 1, dtype=rows.dtype, device=rows.device) / per_arc
+        for k in range(self.segments):
+            start, rot = rows[:, k, :3], rows[:, k, 3:12].reshape(B, 3, 3)
+            kappa, length = rows[:, k, 12:14], rows[:, k, 14]
+            s = length[:, None] * frac  # (B, per_arc)
+            local, _ = arc_point(kappa[:, None, :].expand(-1, per_arc, -1), s)
+            points.append(start[:, None, :] + local @ rot.transpose(1, 2))
+        return torch.cat([points[0][:, None, :], *points[1:]], dim=1)
+
     @staticmethod
     def _offset(x: torch.Tensor, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """x (N, 3) and arc rows (N or 1, A, ROW) -> the arclength s* (N, A) of each arc's nearest point
@@ -235,7 +249,7 @@ class BackboneWarp(nn.Module):
         return p0 + local @ r0.t()
 
 
-def estimate_backbone(
+def carve_hulls(
     cameras: Sequence[Camera],
     masks: np.ndarray | torch.Tensor,
     configs: np.ndarray,
@@ -244,24 +258,11 @@ def estimate_backbone(
     max_configs: int = 24,
     max_views: int = 12,
     seed: int = 0,
-) -> tuple[np.ndarray, np.ndarray, float]:
-    """Base point, axis and length (world frame, metres) of a clamped trunk, from its training masks.
-
-    Each configuration's visual hull is carved on a resolution^3 grid over the scene box from up to
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The visual hull of each configuration on a resolution^3 grid over the scene box, from up to
     `max_views` of its images (a point is kept when some view sees it and none in whose image it falls
-    sees background).
-    The base region is where the hulls agree most (the part that moves least: occupied in at least 80 %
-    as many configurations as the most-occupied point); the axis runs from its centroid to the centroid
-    of the union of the hulls; the base is the base region's far end against the axis, and the length
-    the farthest occupied point from it.
-
-    Args:
-        cameras: the N images' cameras, masks (N, H, W) (nonzero: robot), configs (N,) configuration
-        ids, scene_box (2, 3).
-
-    Raises:
-        ValueError: no grid point lies in any configuration's hull (masks or cameras that disagree).
-    """
+    sees background): (config ids (K,), grid points (G, 3) world, occupied (K, G) bool), for up to
+    `max_configs` configurations."""
     masks = masks.numpy() if isinstance(masks, torch.Tensor) else np.asarray(masks)
     configs = np.asarray(configs)
     box = np.asarray(scene_box, dtype=np.float64)
@@ -272,8 +273,8 @@ def estimate_backbone(
     ids = np.unique(configs)
     if len(ids) > max_configs:
         ids = rng.choice(ids, max_configs, replace=False)
-    count = np.zeros(len(grid), dtype=np.int64)
-    for c in ids:
+    occupied = np.zeros((len(ids), len(grid)), dtype=bool)
+    for k, c in enumerate(ids):
         frames = np.flatnonzero(configs == c)
         if len(frames) > max_views:
             frames = rng.choice(frames, max_views, replace=False)
@@ -288,16 +289,104 @@ def estimate_backbone(
             background = seen & (masks[i][row, col] == 0)
             inside &= ~background
             seen_any |= seen
-        count += inside & seen_any
+        occupied[k] = inside & seen_any
+    return ids, grid, occupied
+
+
+def estimate_backbone(
+    cameras: Sequence[Camera],
+    masks: np.ndarray | torch.Tensor,
+    configs: np.ndarray,
+    scene_box: np.ndarray,
+    resolution: int = 40,
+    max_configs: int = 24,
+    max_views: int = 12,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Base point, axis and length (world frame, metres) of a clamped trunk, from its training masks.
+
+    Each configuration's visual hull is carved (`carve_hulls`). The base region is where the hulls
+    agree most (the part that moves least: occupied in at least 80 % as many configurations as the
+    most-occupied point); the axis runs from its centroid to the centroid of the union of the hulls;
+    the base is the base region's far end against the axis, and the length the farthest occupied point
+    from it.
+
+    Args:
+        cameras: the N images' cameras, masks (N, H, W) (nonzero: robot), configs (N,) configuration
+        ids, scene_box (2, 3).
+
+    Raises:
+        ValueError: no grid point lies in any configuration's hull (masks or cameras that disagree).
+    """
+    hulls = carve_hulls(cameras, masks, configs, scene_box, resolution, max_configs, max_views, seed)
+    _, grid, occupied = hulls
+    count = occupied.sum(axis=0)
     if count.max() == 0:
         raise ValueError("no point of the scene box lies inside every mask of any configuration")
     base_region = grid[count >= 0.8 * count.max()]
-    occupied = grid[count > 0]
+    occupied_any = grid[count > 0]
     centre = base_region.mean(axis=0)
-    axis = occupied.mean(axis=0) - centre
+    axis = occupied_any.mean(axis=0) - centre
     if np.linalg.norm(axis) < 1e-9:  # nothing moves: take the hull's longest extent
-        axis = np.linalg.svd(occupied - occupied.mean(axis=0), full_matrices=False)[2][0]
+        axis = np.linalg.svd(occupied_any - occupied_any.mean(axis=0), full_matrices=False)[2][0]
     axis = axis / np.linalg.norm(axis)
     base = centre + axis * float(((base_region - centre) @ axis).min())
-    length = float(np.linalg.norm(occupied - base, axis=1).max())
+    length = float(np.linalg.norm(occupied_any - base, axis=1).max())
     return base, axis, length
+
+
+def fit_tendons_to_hulls(
+    warp: BackboneWarp,
+    cables_normalized: torch.Tensor,
+    hulls: Sequence[torch.Tensor],
+    steps: int = 80,
+    polish: int = 200,
+    lr: float = 0.05,
+) -> float:
+    """Start the warp's tendon map where its centre line runs through each configuration's visual
+    hull (normalised frame), before the field is trained: the levers' directions are otherwise a
+    guess, and from a wrong one (the cables' order around the trunk rotated or mirrored) the training
+    settles with bends in the wrong direction. A two-sided chamfer between the centre line's points and
+    each hull's points, from every rotation of the evenly spread levers by half their spacing and its
+    mirror image, `steps` Adam steps each; the best start then `polish` more. The tendon map's
+    parameters only. Returns the final loss (normalised units squared).
+
+    cables_normalized: (K, C), one row per hull; hulls: K tensors (n_k, 3)."""
+    tendons = warp.tendons
+    if tendons is None:
+        raise ValueError("fit_tendons_to_hulls: the warp has no tendon map")
+
+    def loss() -> torch.Tensor:
+        line = warp.centerline(cables_normalized)
+        total = line.new_zeros(())
+        for k, hull in enumerate(hulls):
+            d = torch.cdist(line[k], hull) ** 2
+            total = total + d.min(dim=0).values.mean() + d.min(dim=1).values.mean()
+        return total / len(hulls)
+
+    def run(n: int) -> float:
+        opt = torch.optim.Adam(tendons.parameters(), lr=lr)
+        for _ in range(n):
+            opt.zero_grad(set_to_none=True)
+            value = loss()
+            value.backward()
+            opt.step()
+        with torch.no_grad():
+            return float(loss())
+
+    start = {k: v.detach().clone() for k, v in tendons.state_dict().items()}
+    C = start["lever"].shape[0]
+    best, best_state = math.inf, start
+    for mirror in (1.0, -1.0):
+        for j in range(2 * C):
+            phi = math.pi * j / C
+            rot = torch.tensor([[math.cos(phi), -math.sin(phi)], [math.sin(phi), math.cos(phi)]])
+            tendons.load_state_dict(start)
+            with torch.no_grad():
+                lever = start["lever"] * torch.tensor([1.0, mirror])
+                tendons.lever.copy_(lever @ rot.t().to(lever))
+            value = run(steps)
+            if value < best:
+                best, best_state = value, {k: v.detach().clone() for k, v in tendons.state_dict().items()}
+    tendons.load_state_dict(best_state)
+    return run(polish)

@@ -48,7 +48,7 @@ from softnerf.config import Config, config_diff
 from softnerf.data import load_dataset
 from softnerf.data.dataset import transforms_fingerprint
 from softnerf.data.labelled import configs_with_meshes, labelled_points
-from softnerf.model.backbone import estimate_backbone
+from softnerf.model.backbone import carve_hulls, estimate_backbone, fit_tendons_to_hulls
 from softnerf.model.losses import psnr
 from softnerf.model.methods import RayOptions
 from softnerf.model.selfmodel import SelfModel
@@ -292,6 +292,8 @@ class Trainer:
         reach = 1.1 * length  # 10 % more: a bent body reaches less far from its base than its length
         length_n = reach / float(norm.scale)
         backbone.place(base_n, axis, length_n)
+        if backbone.tendons is not None:
+            self._fit_tendons(backbone)
         outside = float(np.abs(base_n + axis * length_n).max()) - 1.0
         # the grid clamps its input to the cube: past it, every point has its face's features; less than
         # one cell of the finest level past the face is within the grid's own interpolation
@@ -303,6 +305,27 @@ class Trainer:
                 "scene_box in transforms.json along that axis.",
                 dataset_root, reach, 1000.0 * outside * float(norm.scale),
             )  # fmt: skip
+
+    def _fit_tendons(self, backbone: Any, max_points: int = 400) -> None:
+        """Start the tendon map on the training configurations' visual hulls (`fit_tendons_to_hulls`)."""
+        ids, grid, occupied = carve_hulls(
+            [f.camera for f in self.data.frames], self.data.mask, self.data.configs.numpy(),
+            self.model.scene_box, seed=self.tcfg.seed,
+        )  # fmt: skip
+        norm = self.net.norm
+        dev = norm.center.device
+        gen = np.random.default_rng(self.tcfg.seed)
+        keep = [k for k in range(len(ids)) if occupied[k].any()]
+        hulls = []
+        for k in keep:
+            pts = grid[occupied[k]]
+            if len(pts) > max_points:
+                pts = pts[gen.choice(len(pts), max_points, replace=False)]
+            hulls.append(norm.points(torch.as_tensor(pts, dtype=torch.float32, device=dev)))
+        first = {int(c): i for i, c in reversed(list(enumerate(self.data.configs.tolist())))}
+        cables = self.data.cable_lengths[[first[int(ids[k])] for k in keep]].to(dev)
+        value = fit_tendons_to_hulls(backbone, norm.cables(cables), hulls)
+        log.info("field.backbone_tendons: started on %d visual hulls (chamfer %.2e)", len(hulls), value)
 
     # -- schedules -------------------------------------------------------------------------------
     def lr_factor(self, it: int) -> float:
