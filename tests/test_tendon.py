@@ -115,3 +115,39 @@ def test_the_warp_takes_the_tendons_alone_or_with_the_mlp():
     rows = warp.kinematics(torch.tensor([[-1.0, 0.0, 1.0]]))
     assert rows.shape == (1, 4 * BackboneWarp.ROW) and bool(torch.isfinite(rows).all())
     assert float(rows.view(4, BackboneWarp.ROW)[:, 12:14].abs().max()) > 0  # the pulled cable bends it
+
+
+def _placed_warp(seed: int) -> BackboneWarp:
+    torch.manual_seed(seed)
+    warp = BackboneWarp(None, 4, TendonMap(3, 4))
+    warp.place(np.array([-0.8, 0.0, 0.0]), np.array([1.0, 0.0, 0.0]), 1.6)
+    return warp
+
+
+def test_fitting_to_visual_hulls_finds_the_levers_from_any_start():
+    """Hulls made around a known rod's centre lines (its levers rotated 100 degrees and mirrored from
+    the start's, so no start is already right): the fitted map puts the tips of settings it never saw
+    within a few per cent of the trunk's length, where the unfitted start is far off."""
+    from softnerf.model.backbone import fit_tendons_to_hulls
+
+    truth = _placed_warp(0)
+    with torch.no_grad():
+        phi = np.radians(100.0)
+        rot = torch.tensor([[np.cos(phi), -np.sin(phi)], [np.sin(phi), np.cos(phi)]], dtype=torch.float32)
+        truth.tendons.lever.copy_((truth.tendons.lever * torch.tensor([1.0, -1.0])) @ rot.t())
+        truth.tendons.log_gain.add_(1.2)  # bends of about a radian
+    gen = torch.Generator().manual_seed(1)
+    train = torch.rand(12, 3, generator=gen) * 2 - 1
+    test = torch.rand(6, 3, generator=gen) * 2 - 1
+    with torch.no_grad():
+        lines = truth.centerline(train, per_arc=16)
+        hulls = [l.repeat(8, 1) + 0.04 * torch.randn(l.shape[0] * 8, 3, generator=gen) for l in lines]
+        true_tips = truth.centerline(test)[:, -1]
+    fitted = _placed_warp(0)
+    with torch.no_grad():
+        before = (fitted.centerline(test)[:, -1] - true_tips).norm(dim=1).max()
+    fit_tendons_to_hulls(fitted, train, hulls)
+    with torch.no_grad():
+        after = (fitted.centerline(test)[:, -1] - true_tips).norm(dim=1)
+    assert float(before) > 0.3
+    assert float(after.max()) < 0.08, after  # 5 % of the length
