@@ -7,6 +7,7 @@ run (`tiny_run`, also used by tests/test_viewer_browser.py), trained once per se
 
 from __future__ import annotations
 
+import http.client
 import os
 import shutil
 import socket
@@ -32,7 +33,7 @@ from softnerf.viewer.app import (
     parse_cables_mm,
 )
 from softnerf.viewer.commands import address_lines, view
-from softnerf.viewer.ui import RecordingUI
+from softnerf.viewer.ui import RecordingUI, RequestGate, check_host
 
 
 def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
@@ -251,3 +252,111 @@ def test_a_model_alone_uses_its_own_robot_json():
     inputs = load_inputs(shipped, device="cpu")
     assert inputs["dataset"] is None and inputs["robot"] is not None
     assert inputs["robot"].length == pytest.approx(TrunkSpec.load(shipped / "robot.json").length)
+
+
+def test_a_bad_host_is_one_line_before_binding(tmp_path, capsys):
+    """`--host 999.1.1.1` used to hang (viser retries the address on 1000 ports, then waits for ever)."""
+    t0 = time.monotonic()
+    with pytest.raises(ValueError, match=r"^--host 999\.1\.1\.1: not an address \("):
+        check_host("999.1.1.1")
+    with pytest.raises(ValueError, match=r"^--host 192\.0\.2\.1: cannot listen there"):  # not this machine's
+        check_host("192.0.2.1")
+    assert time.monotonic() - t0 < 10
+    check_host("127.0.0.1")
+    pytest.importorskip("viser")
+    from softnerf.viewer.__main__ import main
+    from softnerf.viewer.ui import ViserUI
+
+    with pytest.raises(ValueError, match="cannot listen there"):
+        ViserUI(host="192.0.2.1", port=8080)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:  # checked before the run is read
+        main(["--run", str(tmp_path / "nope"), "--host", "999.1.1.1"])
+    assert exc.value.code == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("softnerf view: error: --host 999.1.1.1: not an address") and "\n" not in err
+    with pytest.raises(ValueError, match="--data-root .*: not a folder"):
+        view(tmp_path, data_root=tmp_path / "nope")
+
+
+def test_the_dataset_box_loads_only_below_the_data_root(tmp_path):
+    """A client typing paths outside the data root gets one message, the same whether the path exists,
+    is a dataset, a symlink out of the root, a `..` or nothing at all."""
+    root, outside = tmp_path / "root", tmp_path / "elsewhere"
+    (root / "notdata").mkdir(parents=True)
+    (outside / "data").mkdir(parents=True)
+    (outside / "data" / "transforms.json").write_text("{}")
+    (root / "link").symlink_to(outside / "data")
+    ui = RecordingUI()
+    settings = ViewerSettings(**SETTINGS)
+    app = ViewerApp(ui, CapsuleModel(), settings=settings, threaded=False, data_roots=[root])
+    app.build()
+    messages = set()
+    for typed in [outside / "data", outside / "missing", root / ".." / "elsewhere" / "data", "link",
+                  "../elsewhere/data", "/etc", "/no/such/folder", "notdata/../../elsewhere"]:  # fmt: skip
+        ui.control("dataset folder").user(str(typed))
+        ui.control("detect damage").user()
+        messages.add(app.controls["damage_text"].value)
+    assert len(messages) == 1, messages
+    (message,) = messages
+    assert "must lie below the data root" in message and str(outside) not in message
+    assert app.dataset_path("notdata") == (root / "notdata").resolve() == app.dataset_path(root / "notdata")
+    ui.control("dataset folder").user("notdata")  # inside the root: read, and its error said
+    ui.control("detect damage").user()
+    assert "transforms.json" in app.controls["damage_text"].value
+    # by default: the folders holding the run and the dataset
+    (tmp_path / "a" / "run").mkdir(parents=True)
+    default = ViewerApp(RecordingUI(), CapsuleModel(), run=tmp_path / "a" / "run", threaded=False)
+    assert default.data_roots == [(tmp_path / "a").resolve()]
+    with pytest.raises(ValueError, match="below the data root"):
+        ViewerApp(RecordingUI(), CapsuleModel(), threaded=False).dataset_path(tmp_path)  # no run: no root
+
+
+def test_the_server_answers_only_its_own_origin_and_host_and_the_token():
+    viser = pytest.importorskip("viser")
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    from softnerf.viewer.ui import ViserUI
+
+    gate = RequestGate("0.0.0.0")  # every interface: any IP literal, never a DNS name
+    assert gate.served("10.1.2.3:8080", 8080) and gate.served("localhost:8080", 8080)
+    assert not gate.served("evil.example:8080", 8080) and not gate.served("localhost:8081", 8080)
+    assert not gate.served("a@localhost:8080", 8080) and not gate.served("localhost:8080/x", 8080)
+    assert not RequestGate("127.0.0.1").served("10.1.2.3:8080", 8080)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        free = s.getsockname()[1]
+    ui = ViserUI(host="127.0.0.1", port=free, token="s3cret")
+    port, protocol = ui.port, [f"viser-v{viser.__version__}"]
+
+    def websocket(path: str = "/?token=s3cret", origin: str | None = f"http://localhost:{ui.port}") -> object:
+        try:
+            with connect(f"ws://127.0.0.1:{port}{path}", origin=origin, subprotocols=protocol,
+                         open_timeout=20) as ws:  # fmt: skip
+                ws.recv(timeout=20)  # the scene
+                return "open"
+        except InvalidStatus as exc:
+            return exc.response.status_code
+
+    def page(host: str) -> int:
+        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=20)
+        try:
+            conn.request("GET", "/", headers={"Host": host})
+            return conn.getresponse().status
+        finally:
+            conn.close()
+
+    try:
+        assert websocket() == "open"
+        assert websocket(origin=f"http://127.0.0.1:{port}") == "open"
+        assert websocket("/") == 403 and websocket("/?token=guess") == 403  # no or a wrong token
+        assert websocket(origin="http://evil.example") == 403  # a page of another site in the browser
+        assert websocket(origin=f"http://localhost:{port + 1}") == 403 and websocket(origin=None) == 403
+        assert page(f"localhost:{port}") == 200
+        assert page(f"evil.example:{port}") == 403  # DNS rebinding: a foreign name for 127.0.0.1
+        assert ui.gate.refused.count("no or wrong token") == 2 and len(ui.gate.refused) == 6
+    finally:
+        ui.close()
+    url = f"http://localhost:{port}/?websocket=ws://localhost:{port}/?token=tok"
+    assert address_lines("127.0.0.1", port, port, "tok")[0] == f"softnerf view: open {url}"

@@ -16,7 +16,8 @@
   - the true mask averaged over N x N blocks|, N = the training's `error_downsample`).
 - Plan: a target (a configuration's centreline, or the simulated shape of typed cables), the planner
   (`plan_and_check`), the target centreline, the plan's predicted body and the simulated result.
-- Damage: a second dataset's per-view mask error (softnerf.tasks.damage, "point" measure) and verdict.
+- Damage: a second dataset's per-view mask error (softnerf.tasks.damage, "point" measure) and verdict;
+  the dataset folder typed must lie below a data root (`dataset_path`).
 - Reload: the newest of RUN/model.pt and RUN/checkpoints/last.pt.
 
 Long jobs (fine meshes, renders, plans, damage) run on background threads; `threaded=False` runs them
@@ -140,6 +141,18 @@ def parse_cables_mm(text: str, num_cables: int) -> np.ndarray:
     if values.shape != (num_cables,) or not np.all(np.isfinite(values)):
         raise ValueError(f"cables: expected {num_cables} numbers in mm, got {text!r}")
     return values / 1000.0
+
+
+def default_data_roots(run: str | Path | None, dataset: Dataset | None) -> list[Path]:
+    """Where the page's dataset-folder box may load from by default: the folder holding the run (for a
+    model file, the folder holding its folder) and the folder holding the dataset, resolved."""
+    roots = []
+    if run is not None:
+        run = Path(run).resolve()
+        roots.append((run if run.is_dir() else run.parent).parent)
+    if dataset is not None:
+        roots.append(Path(dataset.root).resolve().parent)
+    return list(dict.fromkeys(roots))
 
 
 def load_inputs(run: str | Path, data: str | Path | None = None, device: str = "auto") -> dict[str, Any]:
@@ -385,6 +398,8 @@ class ViewerApp:
         run: the run folder (for reloading), or None.
         settings: resolutions, debounce, planner settings.
         threaded: run meshes and jobs on background threads (False: inline, for tests).
+        data_roots: the folders below which the damage box loads datasets (default:
+            `default_data_roots(run, dataset)`; none without a run or dataset).
     """
 
     def __init__(
@@ -397,11 +412,14 @@ class ViewerApp:
         settings: ViewerSettings | None = None,
         threaded: bool = True,
         device: str = "auto",
+        data_roots: list[str | Path] | None = None,
     ) -> None:
         self.ui, self.model, self.dataset, self.robot = ui, model, dataset, robot
         self.run = None if run is None else Path(run)
         self.settings = settings or ViewerSettings()
         self.device = device
+        roots = default_data_roots(run, dataset) if data_roots is None else data_roots
+        self.data_roots = [Path(r).resolve() for r in roots]
         self.lock = threading.RLock()
         names = list(dataset.cable_names) if dataset is not None else list(model.cable_names)
         if len(names) != model.num_cables:
@@ -434,19 +452,25 @@ class ViewerApp:
         device: str = "auto",
         settings: ViewerSettings | None = None,
         threaded: bool = True,
+        data_roots: list[str | Path] | None = None,
     ) -> ViewerApp:
         """The viewer of a run folder (or model .pt) and a dataset (`load_inputs`)."""
         inputs = load_inputs(run, data, device)
-        return cls.from_inputs(ui, inputs, settings, threaded)
+        return cls.from_inputs(ui, inputs, settings, threaded, data_roots)
 
     @classmethod
     def from_inputs(
-        cls, ui: UI, inputs: dict[str, Any], settings: ViewerSettings | None = None, threaded: bool = True
+        cls,
+        ui: UI,
+        inputs: dict[str, Any],
+        settings: ViewerSettings | None = None,
+        threaded: bool = True,
+        data_roots: list[str | Path] | None = None,
     ) -> ViewerApp:
         """The viewer of what `load_inputs` read."""
         app = cls(
             ui, inputs["model"], inputs["dataset"], inputs["robot"], inputs["run"], settings, threaded,
-            inputs["device"],
+            inputs["device"], data_roots,
         )  # fmt: skip
         app.checkpoint = inputs["checkpoint"]
         return app
@@ -508,7 +532,10 @@ class ViewerApp:
         with ui.folder("Damage"):
             self.controls["damage_data"] = ui.text("dataset folder", "")
             self.controls["damage"] = ui.button("detect damage", lambda _: self.on_damage())
-            self.controls["damage_text"] = ui.markdown("Load a second dataset of the robot.")
+            roots = " or ".join(f"`{r}`" for r in self.data_roots) or "none (no run or dataset)"
+            self.controls["damage_text"] = ui.markdown(
+                f"Load a second dataset of the robot: a folder below {roots} (`--data-root`)."
+            )
         with ui.folder("Model"):
             self.controls["reload"] = ui.button("reload newest checkpoint", lambda _: self.on_reload())
             self.controls["reload_text"] = ui.markdown(self._checkpoint_text())
@@ -841,11 +868,33 @@ class ViewerApp:
             )
         return self.dataset, "the run's dataset"
 
+    def dataset_path(self, text: str | Path) -> Path:
+        """A dataset folder typed on the page, resolved (symlinks followed), if it lies below one of
+        `data_roots`; a relative path is taken from each root in turn.
+
+        Raises:
+            ValueError: outside every root, with one message whatever the path: it never says whether
+                a path outside the roots exists.
+        """
+        inside = []
+        for root in self.data_roots:
+            try:
+                path = (root / text).resolve()  # an absolute `text` replaces the root
+            except (OSError, RuntimeError, ValueError):  # a symlink loop, a NUL byte
+                continue
+            if path.is_relative_to(root):
+                inside.append(path)
+        if not inside:
+            roots = " or ".join(str(r) for r in self.data_roots) or "none"
+            raise ValueError(f"the dataset folder must lie below the data root ({roots}; --data-root)")
+        return next((p for p in inside if p.is_dir()), inside[0])
+
     def run_damage(self, path: str | Path) -> Any:
-        """The model's per-view mask error on the dataset at `path` and the detection verdict (`detect`,
-        "point" measure); the views are drawn as frusta coloured by their error (green: as on the
-        original data, red: at the damage threshold or above). The renders `detect` makes are kept
-        (`CachedRenders`), so the per-view errors cost nothing more."""
+        """The model's per-view mask error on the dataset at `path` (below a data root: `dataset_path`)
+        and the detection verdict (`detect`, "point" measure); the views are drawn as frusta coloured by
+        their error (green: as on the original data, red: at the damage threshold or above). The renders
+        `detect` makes are kept (`CachedRenders`), so the per-view errors cost nothing more."""
+        path = self.dataset_path(path)
         with self.lock:
             model = self.model
         data = open_dataset(path, model.num_cables, self.run or "the model")

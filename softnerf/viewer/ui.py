@@ -5,13 +5,24 @@ Controls are `Control` objects: `.value` reads the current value and `.set(value
 calling the control's callback (the app sets sliders from a configuration without one mesh update per
 slider); a user's input calls the callback with the new value. Scene objects are addressed by name
 ("/model/mesh"); adding one under an existing name replaces it.
+
+Who may connect (`ViserUI`): `check_host` refuses an address this machine cannot listen on before
+viser binds; `RequestGate` answers 403 to a request whose Host header, or a WebSocket whose Origin, is
+not the served address, and to a WebSocket without the launch's token (docs/viewer.md, "Who can
+connect").
 """
 
 from __future__ import annotations
 
 import contextlib
+import hmac
+import http
 import io
+import ipaddress
+import socket
+import sys
 import threading
+import urllib.parse
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
@@ -269,6 +280,131 @@ class RecordingUI(UI):
             self.log.append(("remove", prefix))
 
 
+# -- who may connect --------------------------------------------------------------------------------
+LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
+ANY_ADDRESS = ("0.0.0.0", "::", "")
+
+
+def check_host(host: str, timeout: float = 5.0) -> None:
+    """Raises ValueError (one line) unless this machine can listen on `host`: it must resolve within
+    `timeout` seconds and a socket must bind to one of its addresses (port 0). viser itself retries a
+    bad address on 1000 ports and then waits for ever."""
+    found: list[Any] = []
+    errors: list[str] = []
+
+    def resolve() -> None:
+        try:
+            found.extend(socket.getaddrinfo(host, 0, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE))
+        except (OSError, UnicodeError, ValueError) as exc:
+            errors.append(getattr(exc, "strerror", None) or str(exc))
+
+    worker = threading.Thread(target=resolve, name="softnerf-view-host", daemon=True)
+    worker.start()
+    worker.join(timeout)
+    if worker.is_alive():
+        raise ValueError(f"--host {host}: not resolved within {timeout:g} s; give an IP address")
+    if errors or not found:
+        raise ValueError(f"--host {host}: not an address ({errors[0] if errors else 'no address'})")
+    for family, kind, proto, _, address in found:
+        with socket.socket(family, kind, proto) as s:
+            try:
+                s.bind(address)
+                return
+            except OSError as exc:
+                errors.append(f"{address[0]}: {exc.strerror or exc}")
+    raise ValueError(f"--host {host}: cannot listen there, not an address of this machine ({errors[-1]})")
+
+
+class RequestGate:
+    """Which requests the viser server answers. Every HTTP request (the page, and a WebSocket's opening
+    handshake) needs one Host header that names the served address: a loopback name (localhost,
+    127.0.0.1, [::1]) or `host`, at the served port; with `host` 0.0.0.0 or ::, also any IP address or
+    this machine's name (a DNS name of an attacker's page, "DNS rebinding", is refused). A WebSocket also
+    needs an Origin of the same kind (http://localhost:PORT: a page of another site open in the browser
+    is refused) and, with a `token`, `?token=TOKEN` in its URL."""
+
+    def __init__(self, host: str, token: str | None = None) -> None:
+        self.token = token
+        self.any_ip = host in ANY_ADDRESS
+        self.names = {*LOOPBACK_NAMES, host.lower().strip("[]")}
+        if self.any_ip:
+            self.names.add(socket.gethostname().lower())
+        self.refused: list[str] = []  # the reasons, one per refused request
+
+    def served(self, netloc: str, port: int) -> bool:
+        """Whether `netloc` ("localhost:8080", from a Host header or an Origin) names this server."""
+        if not netloc or any(c in netloc for c in "@/?#\\ \t"):
+            return False
+        try:
+            parts = urllib.parse.urlsplit("//" + netloc)
+            name, given = parts.hostname, parts.port or 80
+        except ValueError:
+            return False
+        if name is None or given != port:
+            return False
+        if name in self.names:
+            return True
+        try:
+            return self.any_ip and bool(ipaddress.ip_address(name))
+        except ValueError:
+            return False
+
+    def refusal(self, path: str, headers: Any, port: int) -> str | None:
+        """Why a request (its path with the query, its `websockets` headers) that came in on `port` is
+        refused, or None: viser answers it."""
+        hosts = headers.get_all("Host")
+        if len(hosts) != 1 or not self.served(hosts[0], port):
+            return "Host header not this server"
+        if not any("websocket" in v.lower() for v in headers.get_all("Upgrade")):
+            return None  # a file of the page: viser's own client, no data
+        origins = headers.get_all("Origin")
+        if len(origins) != 1 or not origins[0].startswith("http://") or not self.served(origins[0][7:], port):
+            return "Origin not this server"
+        if self.token is not None:
+            given = urllib.parse.parse_qs(urllib.parse.urlsplit(path).query).get("token", [""])[0]
+            if not hmac.compare_digest(given.encode(), self.token.encode()):
+                return "no or wrong token"
+        return None
+
+
+_SERVE_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def gated_serve(gate: RequestGate) -> Iterator[list[bool]]:
+    """While viser starts its server: every request goes through `gate` before viser's own handler.
+
+    A documented monkeypatch: viser (1.1) has no hook for the opening handshake. Its
+    `WebsockServer._background_worker` (viser/infra/_infra.py) calls
+    `websockets.asyncio.server.serve(..., process_request=viser_http_server)`; this replaces that
+    function, for as long as `ViserServer()` takes to bind (it returns once the server listens), with one
+    that puts `gate` in front of viser's `process_request`, and restores it after. The list yielded
+    holds True once viser went through it: `ViserUI` refuses to run without (viser changed)."""
+    import websockets.asyncio.server as ws_server
+
+    original, installed = ws_server.serve, []
+
+    def serve(*args: Any, process_request: Any = None, **kwargs: Any) -> Any:
+        def process(connection: Any, request: Any) -> Any:
+            reason = gate.refusal(request.path, request.headers, int(connection.local_address[1]))
+            if reason is not None:
+                gate.refused.append(reason)
+                print(f"softnerf view: refused a request from {connection.remote_address[0]}: {reason}",
+                      file=sys.stderr, flush=True)  # fmt: skip
+                return connection.respond(http.HTTPStatus.FORBIDDEN, "Forbidden\n")
+            return None if process_request is None else process_request(connection, request)
+
+        installed.append(True)
+        return original(*args, process_request=process, **kwargs)
+
+    with _SERVE_LOCK:
+        ws_server.serve = serve
+        try:
+            yield installed
+        finally:
+            ws_server.serve = original
+
+
 class _ViserControl(Control):
     """A Control over a viser GUI handle."""
 
@@ -309,13 +445,26 @@ class _ViserControl(Control):
 
 class ViserUI(UI):
     """The UI served by a viser server on `host`:`port` (viser takes the next free port when it is in
-    use: `port` is then the one taken). Its banner is not printed; the caller prints the address."""
+    use: `port` is then the one taken). Its banner is not printed; the caller prints the address.
+    Requests pass `RequestGate(host, token)` (Host, Origin, and with a `token` the WebSocket's
+    `?token=`); `host` is checked first (`check_host`)."""
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 8080, label: str = "SoftNeRF") -> None:
+    def __init__(
+        self, host: str = "127.0.0.1", port: int = 8080, label: str = "SoftNeRF", token: str | None = None
+    ) -> None:
         viser = import_viser()
+        check_host(host)
         self._tf = viser.transforms
-        with contextlib.redirect_stdout(io.StringIO()):
+        self.token, self.gate = token, RequestGate(host, token)
+        with contextlib.redirect_stdout(io.StringIO()), gated_serve(self.gate) as installed:
             self.server = viser.ViserServer(host=host, port=port, label=label, verbose=False)
+        if not installed:
+            self.server.stop()
+            raise RuntimeError(
+                "viser did not start its server through websockets.asyncio.server.serve: the viewer's "
+                "Host/Origin/token check is not in place, so it does not serve (see gated_serve in "
+                "softnerf/viewer/ui.py)"
+            )
         self.server.scene.configure_default_lights(enabled=True, cast_shadow=False)  # software WebGL too
         self.host = host
         self.port = int(self.server.get_port())
