@@ -151,3 +151,25 @@ def test_fitting_to_visual_hulls_finds_the_levers_from_any_start():
         after = (fitted.centerline(test)[:, -1] - true_tips).norm(dim=1)
     assert float(before) > 0.3
     assert float(after.max()) < 0.08, after  # 5 % of the length
+
+
+def test_gravity_bends_a_horizontal_cantilever_down_by_its_weights_moment_and_a_vertical_one_not_at_all():
+    """One arc, cables slack: its weight w = m l at the midpoint gives the moment w l / 2 about the base,
+    so the curvature is b w l / 2 (small sag: the fixed point is the linear answer), downwards; hanging
+    straight down there is no moment and no bend."""
+    warp = BackboneWarp(None, 1, TendonMap(2, 1))
+    slack = torch.tensor([[1.0, 1.0]])
+    with torch.no_grad():
+        warp.tendons.taut_at.fill_(-1.0)  # every command is longer than where the cables become taut
+        warp.tendons.sag.fill_(1e-3)
+    for axis, bends in (((1.0, 0.0, 0.0), True), ((0.0, 0.0, -1.0), False)):
+        warp.place(np.zeros(3), np.array(axis), 1.0)
+        with torch.no_grad():
+            assert float(warp.tendons.tensions(slack).abs().max()) == 0.0
+            z = warp.tendons(slack, warp.arc_poses)[0, 0]
+            tip = warp.centerline(slack)[0, -1]
+        length, b = float(warp.rest_lengths()[0]), float(warp.tendons.log_bend.exp()[0])
+        expected = b * 1e-3 * length * length / 2 if bends else 0.0
+        assert abs(float(z[:2].norm()) - expected) <= 0.01 * b * 1e-3 * length * length / 2
+        if bends:
+            assert float(tip[2]) < 0.0  # down

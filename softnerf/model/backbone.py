@@ -164,12 +164,17 @@ class BackboneWarp(nn.Module):
         B = cables_normalized.shape[0]
         out = cables_normalized.new_zeros(B, self.segments, 3)
         if self.tendons is not None:
-            out = out + self.tendons(cables_normalized)
+            out = out + self.tendons(cables_normalized, self.arc_poses)
         if self.mlp is not None:
             out = out + self.mlp(cables_normalized).view(B, self.segments, 3)
+        return self.chain(out)
+
+    def chain(self, shape: torch.Tensor) -> torch.Tensor:
+        """Per-arc shapes (B, S, 3: curvature vector, raw log-stretch) -> the rows (B, S * ROW)."""
+        B = shape.shape[0]
         rest = self.rest_lengths()
-        kappa = out[..., :2] / rest.sum()
-        lengths = rest * torch.exp(bounded_log_stretch(out[..., 2]))
+        kappa = shape[..., :2] / rest.sum()
+        lengths = rest * torch.exp(bounded_log_stretch(shape[..., 2]))
         p, r = self.base_pose()
         point, rot = p.expand(B, 3), r.expand(B, 3, 3)
         rows = []
@@ -179,6 +184,16 @@ class BackboneWarp(nn.Module):
             point = point + (rot @ end[..., None])[..., 0]
             rot = rot @ rotation_matrix(omega)
         return torch.cat(rows, dim=-1)
+
+    def arc_poses(self, shape: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Per-arc shapes (B, S, 3) -> each arc's start point (B, S, 3), frame (B, S, 3, 3), midpoint
+        (B, S, 3) and length (B, S), normalised frame: what the tendon map's gravity needs."""
+        B, S = shape.shape[:2]
+        rows = self.chain(shape).view(B, S, self.ROW)
+        start, rot = rows[..., :3], rows[..., 3:12].reshape(B, S, 3, 3)
+        kappa, length = rows[..., 12:14], rows[..., 14]
+        local, _ = arc_point(kappa, 0.5 * length)
+        return start, rot, start + (rot @ local[..., None])[..., 0], length
 
     def centerline(self, cables_normalized: torch.Tensor, per_arc: int = 8) -> torch.Tensor:
         """(B, C) -> points (B, S * per_arc + 1, 3) along the centre line, base to tip (normalised frame)."""
