@@ -1054,3 +1054,24 @@ def test_the_fault_hook_is_dead_unless_a_test_arms_it(monkeypatch, capsys):
     monkeypatch.setenv("SOFTNERF_FAULT_ARMED", "test")
     with pytest.raises(ValueError, match="SOFTNERF_FAULT: expected NAME"):
         fault_point("here")
+
+
+@pytest.mark.parametrize("damage", ["missing_key", "wrong_shape", "bare_tensor"])
+def test_a_model_whose_weights_do_not_match_its_config_is_one_line(reference, tmp_path, capsys, damage):
+    """A model.pt edited by hand, from another version, or a bare tensor: `mesh` says so in one line
+    naming the file, with no traceback."""
+    ckpt = torch.load(reference / "model.pt", weights_only=True)
+    name = next(iter(ckpt["state_dict"]))
+    if damage == "missing_key":
+        del ckpt["state_dict"][name]
+    elif damage == "wrong_shape":
+        ckpt["state_dict"][name] = torch.zeros(3, 1, 7)
+    else:
+        ckpt = torch.zeros(4)
+    path = tmp_path / "model.pt"
+    torch.save(ckpt, path)
+    code, err = _cli(["mesh", "--run", str(path), "--cables", "0.19", "0.19", "0.19", "0.19",
+                      "--out", str(tmp_path / "m.ply")], capsys)  # fmt: skip
+    assert code == 1
+    assert str(path) in _error_line(err, "mesh")
+    assert "Traceback" not in err

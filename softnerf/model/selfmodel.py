@@ -95,7 +95,14 @@ class SelfModel:
             check_grid_device(net, dev)
         except ValueError as exc:
             raise ValueError(f"{source}: {exc}") from exc
-        net.load_state_dict(ckpt["state_dict"])
+        try:
+            net.load_state_dict(ckpt["state_dict"])
+        except (RuntimeError, TypeError, AttributeError) as exc:  # weights of another config or version
+            first = str(exc).strip().splitlines()
+            detail = " ".join(line.strip() for line in first[1:3]) or (first[0] if first else "")
+            raise ValueError(
+                f"{source}: field 'state_dict' does not match the model its config describes ({detail})"
+            ) from None
         return cls(net.to(dev), ckpt.get("cable_names"), ckpt.get("meta"))
 
     @classmethod
@@ -114,6 +121,8 @@ class SelfModel:
             ckpt = torch.load(path, map_location="cpu", weights_only=True)  # a file must not run code
         except Exception as exc:  # a truncated or foreign file
             raise ValueError(f"{path}: cannot be read as a SoftNeRF model ({exc})") from exc
+        if not isinstance(ckpt, dict):
+            raise ValueError(f"{path}: not a SoftNeRF model (a {type(ckpt).__name__}, not a checkpoint dict)")
         if "model" in ckpt and "format" not in ckpt:  # a training checkpoint
             ckpt = ckpt["model"]
         return cls.from_checkpoint(ckpt, device, source=str(path))
