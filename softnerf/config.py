@@ -16,7 +16,7 @@ from typing import Any, Literal, get_args, get_type_hints
 
 from softnerf.utils import atomic_write_text
 
-PresetName = Literal["paper", "fast", "precise", "tiny"]
+PresetName = Literal["paper", "fast", "precise", "tendon", "tiny"]
 
 
 def _check(prefix: str, obj: Any, rules: dict[str, tuple[Any, str]]) -> None:
@@ -496,6 +496,21 @@ def precise() -> Config:
     return cfg
 
 
+def tendon() -> Config:
+    """`precise` with the warp's arcs from the mechanics of a rod with pull-only cables
+    (`field.backbone_tendons`, model.tendon; its levers first fitted to the training masks' visual hulls)
+    instead of a free MLP, and the field seeing the cables only through that warp
+    (`kinematic_concat` off): a model of a handful of numbers per arc and per cable from cables to
+    shape, which carries to cable settings far from the training ones
+    (docs/results/generalization/README.md)."""
+    cfg = precise()
+    cfg.preset = "tendon"
+    cfg.field.backbone_tendons = True
+    cfg.field.backbone_mlp = False
+    cfg.field.kinematic_concat = False
+    return cfg
+
+
 def tiny() -> Config:
     """Seconds on a CPU: for tests."""
     cfg = Config(preset="tiny")
@@ -532,7 +547,7 @@ def tiny() -> Config:
     return cfg
 
 
-PRESETS = {"paper": paper, "fast": fast, "precise": precise, "tiny": tiny}
+PRESETS = {"paper": paper, "fast": fast, "precise": precise, "tendon": tendon, "tiny": tiny}
 
 # the parts of the training schedule given in iterations, which `scale_schedule` scales with the total
 SCALED_SCHEDULE = ("warmup_iters", "coarse_iters", "cos_anneal_iters", "level_every", "error_refresh_every")

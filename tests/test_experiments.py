@@ -385,7 +385,7 @@ def test_plan_puts_the_evaluations_on_the_trainers_callbacks():
 
 def test_budgets_and_presets_share_one_vocabulary():
     # Table II has a budget for each of the paper's presets; `precise` goes beyond the paper
-    assert sorted(BUDGETS) == sorted(set(PRESETS) - {"precise"})
+    assert sorted(BUDGETS) == sorted(set(PRESETS) - {"precise", "tendon"})
     assert all(b.name == name == b.preset for name, b in BUDGETS.items())
 
 

@@ -173,3 +173,15 @@ def test_gravity_bends_a_horizontal_cantilever_down_by_its_weights_moment_and_a_
         assert abs(float(z[:2].norm()) - expected) <= 0.01 * b * 1e-3 * length * length / 2
         if bends:
             assert float(tip[2]) < 0.0  # down
+
+
+def test_the_tendon_preset_maps_cables_to_shape_only_through_the_rod():
+    from softnerf.config import preset
+    from softnerf.model.fields import KinematicSDFField
+
+    cfg = preset("tendon")
+    assert cfg.preset == "tendon" and cfg.field.backbone and cfg.field.backbone_tendons
+    field = KinematicSDFField(cfg.field, 5)
+    assert field.backbone.mlp is None and isinstance(field.backbone.tendons, TendonMap)
+    first = next(m for m in field.sdf_decoder if isinstance(m, torch.nn.Linear))
+    assert first.in_features == 3 + field.hash_grid.output_dim  # x and F_g: no F_k beside them
