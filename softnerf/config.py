@@ -498,16 +498,15 @@ def precise() -> Config:
 
 def tendon() -> Config:
     """`precise` with the warp's arcs from the mechanics of a rod with pull-only cables
-    (`field.backbone_tendons`, model.tendon; its levers first fitted to the training masks' visual hulls)
-    instead of a free MLP, and the field seeing the cables only through that warp
-    (`kinematic_concat` off): a model of a handful of numbers per arc and per cable from cables to
-    shape, which carries to cable settings far from the training ones
-    (docs/results/generalization/README.md)."""
+    (`field.backbone_tendons`, model.tendon; its levers first fitted to the training masks' visual
+    hulls) instead of a free MLP: a handful of numbers per arc and per cable from cables to shape,
+    which carries to cable settings far from the training ones. The field still sees F_k beside the
+    unbent point, for the details the rod does not bend (chosen on validation settings:
+    docs/results/generalization/README.md)."""
     cfg = precise()
     cfg.preset = "tendon"
     cfg.field.backbone_tendons = True
     cfg.field.backbone_mlp = False
-    cfg.field.kinematic_concat = False
     return cfg
 
 

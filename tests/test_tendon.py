@@ -175,7 +175,7 @@ def test_gravity_bends_a_horizontal_cantilever_down_by_its_weights_moment_and_a_
             assert float(tip[2]) < 0.0  # down
 
 
-def test_the_tendon_preset_maps_cables_to_shape_only_through_the_rod():
+def test_the_tendon_preset_bends_the_backbone_by_the_rod_alone():
     from softnerf.config import preset
     from softnerf.model.fields import KinematicSDFField
 
@@ -183,5 +183,3 @@ def test_the_tendon_preset_maps_cables_to_shape_only_through_the_rod():
     assert cfg.preset == "tendon" and cfg.field.backbone and cfg.field.backbone_tendons
     field = KinematicSDFField(cfg.field, 5)
     assert field.backbone.mlp is None and isinstance(field.backbone.tendons, TendonMap)
-    first = next(m for m in field.sdf_decoder if isinstance(m, torch.nn.Linear))
-    assert first.in_features == 3 + field.hash_grid.output_dim  # x and F_g: no F_k beside them
