@@ -98,20 +98,17 @@ class FieldConfig:
     # straight canonical trunk before the grid (model.backbone.BackboneWarp); its base pose and length
     # start from the training masks' visual hull
     backbone: bool = False
-    # The warp's map from cables to arcs: the rod's equilibrium with pull-only cables
-    # (model.tendon), a free MLP, or both (the MLP then corrects the rod)
-    backbone_tendons: bool = False
-    backbone_mlp: bool = True
+    # The warp's map from cables to arcs: a free MLP, or the equilibrium of a rod with pull-only cables
+    # (model.tendon). Measured and not kept: the MLP as a residual over the rod (it memorises again;
+    # docs/results/generalization/README.md)
+    backbone_map: Literal["mlp", "tendons"] = "mlp"
     backbone_segments: int = 6
     backbone_width: int = 64
     backbone_depth: int = 3
 
     def __post_init__(self) -> None:
-        if self.backbone and not (self.backbone_tendons or self.backbone_mlp):
-            raise ValueError(
-                "field.backbone_mlp: False needs field.backbone_tendons: True (nothing would map the "
-                "cables to the backbone)"
-            )
+        if self.backbone_map not in ("mlp", "tendons"):
+            raise ValueError(f"field.backbone_map: expected 'mlp' or 'tendons', got {self.backbone_map!r}")
         if not (self.backbone or self.kinematic_concat):
             raise ValueError(
                 "field.kinematic_concat: False needs field.backbone: True (the field would not see the "
@@ -498,15 +495,14 @@ def precise() -> Config:
 
 def tendon() -> Config:
     """`precise` with the warp's arcs from the mechanics of a rod with pull-only cables
-    (`field.backbone_tendons`, model.tendon; its levers first fitted to the training masks' visual
+    (`field.backbone_map tendons`, model.tendon; its levers first fitted to the training masks' visual
     hulls) instead of a free MLP: a handful of numbers per arc and per cable from cables to shape,
     which carries to cable settings far from the training ones. The field still sees F_k beside the
     unbent point, for the details the rod does not bend (chosen on validation settings:
     docs/results/generalization/README.md)."""
     cfg = precise()
     cfg.preset = "tendon"
-    cfg.field.backbone_tendons = True
-    cfg.field.backbone_mlp = False
+    cfg.field.backbone_map = "tendons"
     return cfg
 
 

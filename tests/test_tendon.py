@@ -106,10 +106,10 @@ def test_the_gradient_is_the_qp_solutions_own():
     assert torch.autograd.gradcheck(shape, (x, *values))
 
 
-def test_the_warp_takes_the_tendons_alone_or_with_the_mlp():
-    with pytest.raises(ValueError, match="field.backbone_mlp"):
-        FieldConfig(backbone=True, backbone_mlp=False)
-    with pytest.raises(ValueError, match="MLP, tendons or both"):
+def test_the_warp_takes_the_tendons_or_the_mlp():
+    with pytest.raises(ValueError, match="field.backbone_map"):
+        FieldConfig(backbone=True, backbone_map="both")
+    with pytest.raises(ValueError, match="by an MLP or by tendons"):
         BackboneWarp(None, 4)
     warp = BackboneWarp(None, 4, TendonMap(3, 4))
     rows = warp.kinematics(torch.tensor([[-1.0, 0.0, 1.0]]))
@@ -180,6 +180,6 @@ def test_the_tendon_preset_bends_the_backbone_by_the_rod_alone():
     from softnerf.model.fields import KinematicSDFField
 
     cfg = preset("tendon")
-    assert cfg.preset == "tendon" and cfg.field.backbone and cfg.field.backbone_tendons
+    assert cfg.preset == "tendon" and cfg.field.backbone and cfg.field.backbone_map == "tendons"
     field = KinematicSDFField(cfg.field, 5)
     assert field.backbone.mlp is None and isinstance(field.backbone.tendons, TendonMap)

@@ -4,8 +4,8 @@ canonical trunk before the grid sees it (`field.backbone`).
 The centre line is a chain of S constant-curvature arcs, the piecewise-constant-curvature model of
 continuum robots (Webster & Jones, IJRR 2010). A map from the normalised cable lengths gives each
 arc's curvature vector (kappa_u, kappa_v) in its own normal plane and its stretch (bounded,
-`bounded_log_stretch`): an MLP, the rod's mechanics (model.tendon, `field.backbone_tendons`), or both,
-the MLP then a residual. Arcs carry their frame without twist, so arc k's frame at arclength s is
+`bounded_log_stretch`): an MLP, or the rod's mechanics (model.tendon, `field.backbone_map tendons`).
+Arcs carry their frame without twist, so arc k's frame at arclength s is
 R_k exp(s [omega_k]x), omega_k = (-kappa_v, kappa_u, 0), and its point is R_k (kappa s^2 B(theta),
 s A(theta)) with theta = |kappa| s, A = sin(theta) / theta, B = (1 - cos(theta)) / theta^2 (Rodrigues).
 
@@ -111,12 +111,12 @@ class BackboneWarp(nn.Module):
     ROW = 15  # per arc: start point (3), start frame (9, row-major), curvature (2), length (1)
 
     def __init__(self, mlp: nn.Sequential | None, segments: int, tendons: TendonMap | None = None):
-        """mlp: normalised cable lengths (C) -> 3 S numbers (each arc's curvature vector and log-stretch);
-        its last layer is zeroed here, so it starts at zero. tendons: the rod's equilibrium
-        (model.tendon), which the MLP then corrects. Without tendons the warp starts as the identity."""
+        """The cables' map to the arcs, one of: mlp, normalised cable lengths (C) -> 3 S numbers (each
+        arc's curvature vector and log-stretch), its last layer zeroed here so that the warp starts as
+        the identity; tendons, the rod's equilibrium (model.tendon)."""
         super().__init__()
-        if mlp is None and tendons is None:
-            raise ValueError("the backbone needs an MLP, tendons or both to map the cables to its arcs")
+        if (mlp is None) == (tendons is None):
+            raise ValueError("the backbone maps the cables to its arcs by an MLP or by tendons: give one")
         self.segments = segments
         self.mlp = mlp
         self.tendons = tendons
@@ -162,12 +162,9 @@ class BackboneWarp(nn.Module):
         kinematics of the chain), curvature and length. Curvatures are in radians per rest length of
         the whole backbone, so an MLP output of 1 bends a uniform trunk by one radian."""
         B = cables_normalized.shape[0]
-        out = cables_normalized.new_zeros(B, self.segments, 3)
         if self.tendons is not None:
-            out = out + self.tendons(cables_normalized, self.arc_poses)
-        if self.mlp is not None:
-            out = out + self.mlp(cables_normalized).view(B, self.segments, 3)
-        return self.chain(out)
+            return self.chain(self.tendons(cables_normalized, self.arc_poses))
+        return self.chain(self.mlp(cables_normalized).view(B, self.segments, 3))
 
     def chain(self, shape: torch.Tensor) -> torch.Tensor:
         """Per-arc shapes (B, S, 3: curvature vector, raw log-stretch) -> the rows (B, S * ROW)."""

@@ -92,10 +92,10 @@ class KinematicSDFField(nn.Module):
             width, depth, segments = cfg.backbone_width, cfg.backbone_depth, cfg.backbone_segments
             dims = [num_cables] + [width] * (depth - 1) + [3 * segments]
             mlp = None
-            if cfg.backbone_mlp:
+            if cfg.backbone_map == "mlp":
                 mlp = _mlp(dims, activation=lambda: nn.Softplus(beta=10))
                 _he_init(mlp)
-            tendons = TendonMap(num_cables, segments) if cfg.backbone_tendons else None
+            tendons = TendonMap(num_cables, segments) if cfg.backbone_map == "tendons" else None
             self.backbone = BackboneWarp(mlp, segments, tendons)
         xyz_dim = 3 if cfg.include_xyz else 0
         in_dim = xyz_dim + self.hash_grid.output_dim + (cfg.kinematic_features if cfg.kinematic_concat else 0)

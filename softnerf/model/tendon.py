@@ -1,5 +1,5 @@
 """A cable-to-shape map with the mechanics of a tendon-driven continuum robot in it
-(`field.backbone_tendons`): the backbone's arcs are the equilibrium of an elastic rod whose cables
+(`field.backbone_map tendons`): the backbone's arcs are the equilibrium of an elastic rod whose cables
 only pull, instead of a free MLP of the cables.
 
 Why: a free MLP from 20 cable settings to arc curvatures memorises them and extrapolates badly; which
@@ -40,8 +40,8 @@ as the generalised force f_k = (M_2, -M_1) (the arc turns about (-kappa_v, kappa
 is z = z0 + D (f(z) + A lambda) with q = d - A^T (z0 + D f). The moment depends on the shape: a few
 fixed-point steps from the weightless solution, each a QP. m_k (`sag`) starts at zero.
 
-An optional residual (the free MLP with its last layer at zero, `field.backbone_mlp`) adds what the
-linear rod misses; it starts at zero, so training starts from the rod.
+A free MLP added to the rod as a residual was measured and not kept: it memorises the training
+settings again (docs/results/generalization/README.md).
 """
 
 from __future__ import annotations

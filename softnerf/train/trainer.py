@@ -325,7 +325,7 @@ class Trainer:
         first = {int(c): i for i, c in reversed(list(enumerate(self.data.configs.tolist())))}
         cables = self.data.cable_lengths[[first[int(ids[k])] for k in keep]].to(dev)
         value = fit_tendons_to_hulls(backbone, norm.cables(cables), hulls)
-        log.info("field.backbone_tendons: started on %d visual hulls (chamfer %.2e)", len(hulls), value)
+        log.info("field.backbone_map tendons: started on %d visual hulls (chamfer %.2e)", len(hulls), value)
 
     # -- schedules -------------------------------------------------------------------------------
     def lr_factor(self, it: int) -> float:
