@@ -70,7 +70,7 @@ def test_a_slack_cable_leaves_the_unloaded_shape():
     with torch.no_grad():
         m.unloaded.copy_(torch.tensor([[0.1, 0.2, -0.05]]))
     x = torch.tensor([[0.9, 0.8]], dtype=torch.float64)  # both longer than where they become taut
-    assert float(m.tensions(x).abs().max()) == 0.0
+    assert float(m.tensions(x).detach().abs().max()) == 0.0
     torch.testing.assert_close(m(x)[0, 0], m.unloaded[0])
 
 

@@ -28,6 +28,10 @@ VIEWS = 6
 N_POINTS = 20000
 
 
+_SPOT = np.zeros((24, 32), bool)  # a few robot pixels: a dataset of empty masks is refused
+_SPOT[10:14, 14:18] = True
+
+
 def similarity(scale: float, rotvec: tuple[float, float, float], shift: tuple[float, float, float]):
     m = np.eye(4)
     m[:3, :3] = scale * Rotation.from_rotvec(rotvec).as_matrix()
@@ -101,7 +105,7 @@ def write_case(root: Path, sfm_to_dataset: np.ndarray, recorded: np.ndarray | No
                     camera=Camera(c2w=moved_c2w(c2w, to_dataset), **intr),
                     cable_lengths=np.array(videos[name]["cable_lengths"]),
                     config=k, split="test" if k == 1 else "train", image=np.zeros((24, 32, 3), np.uint8),
-                    mask=np.zeros((24, 32), bool), view=v, name=stem,
+                    mask=_SPOT, view=v, name=stem,
                 )  # fmt: skip
             writer.add_config(k, name=name, frames=list(range(VIEWS)))
             predicted[k] = tube(25.0 * k).apply_transform(to_dataset)
