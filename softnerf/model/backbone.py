@@ -310,10 +310,7 @@ def estimate_backbone(
     masks: np.ndarray | torch.Tensor,
     configs: np.ndarray,
     scene_box: np.ndarray,
-    resolution: int = 40,
-    max_configs: int = 24,
-    max_views: int = 12,
-    seed: int = 0,
+    **carve: int,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Base point, axis and length (world frame, metres) of a clamped trunk, from its training masks.
 
@@ -325,13 +322,12 @@ def estimate_backbone(
 
     Args:
         cameras: the N images' cameras, masks (N, H, W) (nonzero: robot), configs (N,) configuration
-        ids, scene_box (2, 3).
+        ids, scene_box (2, 3); carve: `carve_hulls`' resolution, max_configs, max_views, seed.
 
     Raises:
         ValueError: no grid point lies in any configuration's hull (masks or cameras that disagree).
     """
-    hulls = carve_hulls(cameras, masks, configs, scene_box, resolution, max_configs, max_views, seed)
-    _, grid, occupied = hulls
+    _, grid, occupied = carve_hulls(cameras, masks, configs, scene_box, **carve)
     count = occupied.sum(axis=0)
     if count.max() == 0:
         raise ValueError("no point of the scene box lies inside every mask of any configuration")
