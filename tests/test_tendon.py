@@ -114,7 +114,7 @@ def test_the_warp_takes_the_tendons_or_the_mlp():
     warp = BackboneWarp(None, 4, TendonMap(3, 4))
     rows = warp.kinematics(torch.tensor([[-1.0, 0.0, 1.0]]))
     assert rows.shape == (1, 4 * BackboneWarp.ROW) and bool(torch.isfinite(rows).all())
-    assert float(rows.view(4, BackboneWarp.ROW)[:, 12:14].abs().max()) > 0  # the pulled cable bends it
+    assert float(rows.detach().view(4, BackboneWarp.ROW)[:, 12:14].abs().max()) > 0  # it bends
 
 
 def _placed_warp(seed: int) -> BackboneWarp:
