@@ -102,6 +102,8 @@ class FieldConfig:
     # (model.tendon). Measured and not kept: the MLP as a residual over the rod (it memorises again;
     # docs/results/generalization/README.md)
     backbone_map: Literal["mlp", "tendons"] = "mlp"
+    # With the tendon map: each arc's weight bends the arcs before it (model.tendon, "Gravity")
+    backbone_gravity: bool = True
     backbone_segments: int = 6
     backbone_width: int = 64
     backbone_depth: int = 3
@@ -109,6 +111,8 @@ class FieldConfig:
     def __post_init__(self) -> None:
         if self.backbone_map not in ("mlp", "tendons"):
             raise ValueError(f"field.backbone_map: expected 'mlp' or 'tendons', got {self.backbone_map!r}")
+        if not self.backbone_gravity and self.backbone_map != "tendons":
+            raise ValueError("field.backbone_gravity: False needs field.backbone_map: 'tendons'")
         if not (self.backbone or self.kinematic_concat):
             raise ValueError(
                 "field.kinematic_concat: False needs field.backbone: True (the field would not see the "

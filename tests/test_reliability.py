@@ -1002,34 +1002,24 @@ def _train_cli(data: Path, run: Path, resume: bool = False) -> None:
           "--no-progress", *(["--resume"] if resume else [])])  # fmt: skip
 
 
-def _signalled_child(fault: str, data: Path, run: Path, err: Path) -> None:
-    os.environ["SOFTNERF_FAULT"], os.environ["SOFTNERF_FAULT_ARMED"] = fault, "test_reliability"
-    with open(err, "w") as fh:
-        os.dup2(fh.fileno(), 2)
-        sys.stderr = fh
-        try:
-            _train_cli(data, run)
-        except SystemExit as exc:
-            fh.flush()
-            os._exit(int(exc.code or 0))
-    os._exit(0)
-
-
 @pytest.mark.parametrize("sig, code", [("TERM", 143), ("INT", 130)])
 def test_sigterm_and_ctrl_c_during_train_save_say_how_to_resume_and_resume_exactly(
     mini, reference, tmp_path, sig, code
 ):
     """The signal arrives inside step 7 (not a checkpoint step): the step finishes, a checkpoint of
     iteration 7 is written, one line says how to go on, exit 143 / 130; --resume ends at the weights of
-    the uninterrupted run."""
-    run, err = tmp_path / "run", tmp_path / "err.txt"
-    proc = mp.get_context("fork").Process(
-        target=_signalled_child, args=(f"train.step@7:{sig}", mini, run, err)
-    )
-    proc.start()
-    proc.join(180)
-    assert proc.exitcode == code
-    text = err.read_text()
+    the uninterrupted run. The training runs in a fresh interpreter, as a user's would: a forked child
+    of this process, which has already used a thread pool, can hang in its first parallel region."""
+    run, cfg = tmp_path / "run", tmp_path / "cfg.json"
+    _cfg().save(cfg)
+    env = {**os.environ, "SOFTNERF_FAULT": f"train.step@7:{sig}", "SOFTNERF_FAULT_ARMED": "test_reliability"}
+    argv = ["train", "--data", str(mini), "--out", str(run), "--config", str(cfg), "--device", "cpu"]
+    proc = subprocess.run(
+        [sys.executable, "-m", "softnerf", *argv, "--no-progress"],
+        env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == code, proc.stderr[-2000:]
+    text = proc.stderr
     assert "Traceback" not in text
     line = [x for x in text.splitlines() if x.startswith("softnerf train:")]
     assert len(line) == 1 and "at iteration 7" in line[0] and "--resume" in line[0], text

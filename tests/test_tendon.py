@@ -168,11 +168,16 @@ def test_gravity_bends_a_horizontal_cantilever_down_by_its_weights_moment_and_a_
             assert float(warp.tendons.tensions(slack).abs().max()) == 0.0
             z = warp.tendons(slack, warp.arc_poses)[0, 0]
             tip = warp.centerline(slack)[0, -1]
-        length, b = float(warp.rest_lengths()[0]), float(warp.tendons.log_bend.exp()[0])
+        length, b = float(warp.rest_lengths()[0].detach()), float(warp.tendons.log_bend.detach().exp()[0])
         expected = b * 1e-3 * length * length / 2 if bends else 0.0
         assert abs(float(z[:2].norm()) - expected) <= 0.01 * b * 1e-3 * length * length / 2
         if bends:
             assert float(tip[2]) < 0.0  # down
+    weightless = BackboneWarp(None, 1, TendonMap(2, 1, gravity=False))
+    weightless.load_state_dict(warp.state_dict())
+    weightless.place(np.zeros(3), np.array((1.0, 0.0, 0.0)), 1.0)
+    with torch.no_grad():  # the same weight, gravity off: horizontal and straight
+        assert float(weightless.tendons(slack, weightless.arc_poses).abs().max()) == 0.0
 
 
 def test_the_tendon_preset_bends_the_backbone_by_the_rod_alone():

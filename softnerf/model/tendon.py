@@ -104,8 +104,9 @@ class TendonMap(nn.Module):
     rod's equilibrium (module docstring). It starts with the cables evenly spread around the centre
     line at unit lever, reaching through every arc, taut from mid-range, and bending the trunk a little."""
 
-    def __init__(self, num_cables: int, segments: int):
+    def __init__(self, num_cables: int, segments: int, gravity: bool = True):
         super().__init__()
+        self.gravity = gravity
         C, S = num_cables, segments
         angles = 2.0 * math.pi * torch.arange(C, dtype=torch.float32) / C
         self.lever = nn.Parameter(torch.stack([torch.cos(angles), torch.sin(angles)], dim=-1))  # u (C, 2)
@@ -156,11 +157,11 @@ class TendonMap(nn.Module):
 
     def forward(self, cables_normalized: torch.Tensor, poses=None) -> torch.Tensor:
         """(B, C) -> (B, S, 3). `poses` (the chain's forward kinematics, `BackboneWarp.arc_poses`) turns
-        gravity on; without it the arcs are weightless."""
+        gravity on (where the map was built with it); without it the arcs are weightless."""
         At, D, z0 = self.levers(), self.compliance(), self.unloaded.reshape(-1)
         lam = self.tensions(cables_normalized)
         z = z0 + (lam @ At) * D
-        if poses is not None:
+        if poses is not None and self.gravity:
             for _ in range(GRAVITY_STEPS):
                 f = self.gravity_force(z, poses)
                 lam = self.tensions(cables_normalized, f)
