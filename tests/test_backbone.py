@@ -303,7 +303,7 @@ def test_a_fresh_training_places_the_backbone_on_the_simulated_trunk_and_fits_it
     import softnerf.train.trainer as trainer_module
 
     assert "outside the hash grid's cube" not in caplog.text  # the simulated trunk fits its grid
-    estimate = trainer_module.estimate_backbone
+    estimate = trainer_module.backbone_from_hulls
 
     def long_trunk(*args, **kwargs):  # a trunk three times as long as its scene box allows
         base, axis, length = estimate(*args, **kwargs)
@@ -318,11 +318,11 @@ def test_a_fresh_training_places_the_backbone_on_the_simulated_trunk_and_fits_it
         r = min(((1 + cell / 2) * np.sign(a[j]) - b[j]) / a[j] for j in range(3) if abs(a[j]) > 1e-9)
         return base, axis, r * float(norm.scale) / 1.1  # the trainer's reach is 1.1 lengths
 
-    monkeypatch.setattr(trainer_module, "estimate_backbone", just_past)
+    monkeypatch.setattr(trainer_module, "backbone_from_hulls", just_past)
     with caplog.at_level(logging.WARNING, logger="softnerf"):
         Trainer(cfg, dataset, out=None, device="cpu", progress=False)
     assert "outside the hash grid's cube" not in caplog.text
-    monkeypatch.setattr(trainer_module, "estimate_backbone", long_trunk)
+    monkeypatch.setattr(trainer_module, "backbone_from_hulls", long_trunk)
     with caplog.at_level(logging.WARNING, logger="softnerf"):
         Trainer(cfg, dataset, out=None, device="cpu", progress=False)
     assert "outside the hash grid's cube" in caplog.text and f"{root}: field.backbone" in caplog.text
@@ -330,7 +330,7 @@ def test_a_fresh_training_places_the_backbone_on_the_simulated_trunk_and_fits_it
     def no_hull(*args, **kwargs):
         raise ValueError("no point of the scene box lies inside every mask of any configuration")
 
-    monkeypatch.setattr(trainer_module, "estimate_backbone", no_hull)
+    monkeypatch.setattr(trainer_module, "backbone_from_hulls", no_hull)
     with pytest.raises(ValueError, match=f"{root}: field.backbone cannot be placed: no point"):
         Trainer(cfg, dataset, out=None, device="cpu", progress=False)
 

@@ -188,3 +188,39 @@ def test_the_tendon_preset_bends_the_backbone_by_the_rod_alone():
     assert cfg.preset == "tendon" and cfg.field.backbone and cfg.field.backbone_map == "tendons"
     field = KinematicSDFField(cfg.field, 5)
     assert field.backbone.mlp is None and isinstance(field.backbone.tendons, TendonMap)
+
+
+def test_a_fresh_training_starts_the_rod_on_the_visual_hulls_near_the_true_tips(tmp_path, monkeypatch):
+    """Trainer.init_backbone with the tendon map: one carving of the training masks places the base and
+    starts the rod on the hulls; the centre line's tips then lie near the simulator's, much nearer than
+    the unfitted rod's (the hull fit skipped)."""
+    import softnerf.train.trainer as trainer_module
+    from softnerf.config import tiny
+    from softnerf.data import load_dataset, simulate_dataset
+
+    root = tmp_path / "tiny"
+    simulate_dataset(root, preset="tiny", seed=3, progress=False)
+    dataset = load_dataset(root)
+    cfg = tiny()
+    cfg.field.backbone, cfg.field.backbone_map, cfg.field.backbone_gravity = True, "tendons", False
+    frames = {f.config: f for f in dataset.split("train")}
+    cables = torch.as_tensor(np.stack([f.cable_lengths for f in frames.values()]), dtype=torch.float32)
+    true_tips = np.stack([np.asarray(dataset.config_info(c)["centerline"])[-1] for c in frames])
+    length = float(np.linalg.norm(np.diff(dataset.config_info(0)["centerline"], axis=0), axis=1).sum())
+
+    def tip_errors() -> np.ndarray:
+        trainer = trainer_module.Trainer(cfg, dataset, out=None, device="cpu", progress=False)
+        warp, norm = trainer.net.field.backbone, trainer.net.norm
+        with torch.no_grad():
+            tips = warp.centerline(norm.cables(cables))[:, -1] * norm.scale + norm.center
+        return np.linalg.norm(tips.numpy() - true_tips, axis=1)
+
+    carved = []
+    carve = trainer_module.carve_hulls
+    monkeypatch.setattr(trainer_module, "carve_hulls", lambda *a, **k: carved.append(1) or carve(*a, **k))
+    fitted = tip_errors()
+    assert len(carved) == 1
+    monkeypatch.setattr(trainer_module, "fit_tendons_to_hulls", lambda *a, **k: 0.0)
+    unfitted = tip_errors()
+    assert np.median(fitted) < 0.1 * length, (fitted, length)
+    assert np.median(fitted) < 0.5 * np.median(unfitted), (fitted, unfitted)

@@ -312,22 +312,29 @@ def estimate_backbone(
     scene_box: np.ndarray,
     **carve: int,
 ) -> tuple[np.ndarray, np.ndarray, float]:
-    """Base point, axis and length (world frame, metres) of a clamped trunk, from its training masks.
-
-    Each configuration's visual hull is carved (`carve_hulls`). The base region is where the hulls
-    agree most (the part that moves least: occupied in at least 80 % as many configurations as the
-    most-occupied point); the axis runs from its centroid to the centroid of the union of the hulls;
-    the base is the base region's far end against the axis, and the length the farthest occupied point
-    from it.
+    """Base point, axis and length (world frame, metres) of a clamped trunk, from its training masks:
+    `backbone_from_hulls` on `carve_hulls`.
 
     Args:
         cameras: the N images' cameras, masks (N, H, W) (nonzero: robot), configs (N,) configuration
         ids, scene_box (2, 3); carve: `carve_hulls`' resolution, max_configs, max_views, seed.
+    """
+    _, grid, occupied = carve_hulls(cameras, masks, configs, scene_box, **carve)
+    return backbone_from_hulls(grid, occupied)
+
+
+def backbone_from_hulls(grid: np.ndarray, occupied: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Base point, axis and length (world frame, metres) of a clamped trunk, from its configurations'
+    visual hulls (`carve_hulls`: grid points (G, 3), occupied (K, G)).
+
+    The base region is where the hulls agree most (the part that moves least: occupied in at least
+    80 % as many configurations as the most-occupied point); the axis runs from its centroid to the
+    centroid of the union of the hulls; the base is the base region's far end against the axis, and
+    the length the farthest occupied point from it.
 
     Raises:
         ValueError: no grid point lies in any configuration's hull (masks or cameras that disagree).
     """
-    _, grid, occupied = carve_hulls(cameras, masks, configs, scene_box, **carve)
     count = occupied.sum(axis=0)
     if count.max() == 0:
         raise ValueError("no point of the scene box lies inside every mask of any configuration")

@@ -48,7 +48,7 @@ from softnerf.config import Config, config_diff
 from softnerf.data import load_dataset
 from softnerf.data.dataset import transforms_fingerprint
 from softnerf.data.labelled import configs_with_meshes, labelled_points
-from softnerf.model.backbone import carve_hulls, estimate_backbone, fit_tendons_to_hulls
+from softnerf.model.backbone import backbone_from_hulls, carve_hulls, fit_tendons_to_hulls
 from softnerf.model.losses import psnr
 from softnerf.model.methods import RayOptions
 from softnerf.model.selfmodel import SelfModel
@@ -275,15 +275,17 @@ class Trainer:
 
     def init_backbone(self, dataset_root: Any) -> None:
         """Place a backbone warp's straight centre line on the trunk the training masks show
-        (`model.backbone.estimate_backbone`), in the normalised scene frame; errors name `dataset_root`."""
+        (`model.backbone.backbone_from_hulls`), in the normalised scene frame, and start a tendon map on
+        the same visual hulls; errors name `dataset_root`."""
         backbone = getattr(self.net.field, "backbone", None)
         if backbone is None:
             return
+        hulls = carve_hulls(
+            [f.camera for f in self.data.frames], self.data.mask, self.data.configs.numpy(),
+            self.model.scene_box, seed=self.tcfg.seed,
+        )  # fmt: skip
         try:
-            base, axis, length = estimate_backbone(
-                [f.camera for f in self.data.frames], self.data.mask, self.data.configs.numpy(),
-                self.model.scene_box, seed=self.tcfg.seed,
-            )  # fmt: skip
+            base, axis, length = backbone_from_hulls(*hulls[1:])
         except ValueError as exc:
             raise ValueError(f"{dataset_root}: field.backbone cannot be placed: {exc}") from exc
         norm = self.net.norm
@@ -293,7 +295,7 @@ class Trainer:
         length_n = reach / float(norm.scale)
         backbone.place(base_n, axis, length_n)
         if backbone.tendons is not None:
-            self._fit_tendons(backbone)
+            self._fit_tendons(backbone, *hulls)
         outside = float(np.abs(base_n + axis * length_n).max()) - 1.0
         # the grid clamps its input to the cube: past it, every point has its face's features; less than
         # one cell of the finest level past the face is within the grid's own interpolation
@@ -306,12 +308,11 @@ class Trainer:
                 dataset_root, reach, 1000.0 * outside * float(norm.scale),
             )  # fmt: skip
 
-    def _fit_tendons(self, backbone: Any, max_points: int = 400) -> None:
-        """Start the tendon map on the training configurations' visual hulls (`fit_tendons_to_hulls`)."""
-        ids, grid, occupied = carve_hulls(
-            [f.camera for f in self.data.frames], self.data.mask, self.data.configs.numpy(),
-            self.model.scene_box, seed=self.tcfg.seed,
-        )  # fmt: skip
+    def _fit_tendons(
+        self, backbone: Any, ids: np.ndarray, grid: np.ndarray, occupied: np.ndarray, max_points: int = 400
+    ) -> None:
+        """Start the tendon map on the training configurations' visual hulls (`carve_hulls`' ids, grid
+        and occupied; `fit_tendons_to_hulls`)."""
         norm = self.net.norm
         dev = norm.center.device
         gen = np.random.default_rng(self.tcfg.seed)
