@@ -746,6 +746,15 @@ def test_resume_refuses_another_dataset_naming_both(mini, reference, tmp_path, c
     with caplog.at_level(logging.WARNING, logger="softnerf"):
         train_run(same, run, _cfg(), device="cpu", resume=True, progress=False)
     assert "same transforms.json" in caplog.text
+    masks = {str(f.mask_path.relative_to(mini)) for f in load_dataset(mini).frames if f.split == "train"}
+    assert masks and set(record["files_sha256"]) >= masks
+    mask = next(f.mask_path for f in load_dataset(same).frames if f.split == "train")
+    pixels = np.array(Image.open(mask))
+    pixels[: pixels.shape[0] // 2] = 0  # a mask edited in place, transforms.json untouched
+    Image.fromarray(pixels).save(mask)
+    with pytest.raises(ValueError) as info:
+        train_run(same, run, _cfg(), device="cpu", resume=True, progress=False)
+    assert str(info.value).startswith(f"{run / 'dataset.json'}: {mask.resolve()} has changed since the run")
 
 
 def test_two_trainings_into_one_folder_the_second_is_refused(mini, tmp_path, capsys):

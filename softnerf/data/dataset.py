@@ -770,6 +770,25 @@ def transforms_fingerprint(root: str | os.PathLike[str]) -> str:
     return hashlib.sha256((Path(root) / "transforms.json").read_bytes()).hexdigest()
 
 
+def files_fingerprint(dataset: Dataset, splits: tuple[str, ...] = ("train", "val")) -> dict[str, str]:
+    """{path relative to the dataset: SHA-256} of the images, masks and depths of the frames a training
+    reads (`splits`): with transforms.json's, a run's dataset for --resume, so that a mask edited in
+    place is noticed. A file outside the dataset (SOFTNERF_ALLOW_OUTSIDE_PATHS) keeps its absolute path."""
+    hashes = {}
+    root = Path(dataset.root).resolve()
+    for frame in dataset.frames:
+        if frame.split not in splits:
+            continue
+        for path in (frame.image_path, frame.mask_path, frame.depth_path):
+            if path is None:
+                continue
+            path = Path(path).resolve()
+            name = str(path.relative_to(root)) if path.is_relative_to(root) else str(path)
+            if name not in hashes:
+                hashes[name] = hashlib.sha256(path.read_bytes()).hexdigest()
+    return hashes
+
+
 # ---------------------------------------------------------------- writing
 def write_png(path: Path, array: np.ndarray) -> None:
     """Write an 8-bit (H, W), (H, W, 3) or 16-bit (H, W) image as PNG."""

@@ -46,7 +46,7 @@ from tqdm import tqdm
 
 from softnerf.config import Config, config_diff
 from softnerf.data import load_dataset
-from softnerf.data.dataset import transforms_fingerprint
+from softnerf.data.dataset import files_fingerprint, transforms_fingerprint
 from softnerf.data.labelled import configs_with_meshes, labelled_points
 from softnerf.model.backbone import backbone_from_hulls, carve_hulls, fit_tendons_to_hulls
 from softnerf.model.losses import psnr
@@ -751,10 +751,11 @@ def _read_checkpoint(ckpt: Path) -> dict[str, Any]:
     raise ValueError(f"{ckpt}: cannot be read, truncated or corrupt ({reason})")
 
 
-def _check_same_dataset(out: Path, data: Path, fingerprint: str) -> None:
-    """--resume: the dataset must be the run's own (RUN/dataset.json: its path and transforms.json's
-    SHA-256). Another content is refused, naming both; the same content at another path (a moved
-    dataset) is accepted with a warning."""
+def _check_same_dataset(out: Path, data: Path, fingerprint: str, files: dict[str, str]) -> None:
+    """--resume: the dataset must be the run's own (RUN/dataset.json: its path, transforms.json's
+    SHA-256 and those of the training images, masks and depths). Another content is refused, naming
+    both (or the first file that changed); the same content at another path (a moved dataset) is
+    accepted with a warning."""
     record_path = out / "dataset.json"
     if not record_path.is_file():
         log.warning("%s: missing; cannot check that --data %s is the run's dataset", record_path, data)
@@ -781,6 +782,16 @@ def _check_same_dataset(out: Path, data: Path, fingerprint: str) -> None:
             f"{record_path}: --data {new_path} {what} the run (transforms.json SHA-256 {fingerprint[:12]} "
             f"now, {old_fp[:12]} in the run); resume with the run's own dataset, or start a new run"
         )
+    old_files = record.get("files_sha256")
+    if isinstance(old_files, dict):  # runs before it recorded transforms.json's only
+        changed = [n for n in sorted(set(old_files) | set(files)) if old_files.get(n) != files.get(n)]
+        if changed:
+            name = changed[0]
+            state = "is new" if name not in old_files else "is gone" if name not in files else "has changed"
+            raise ValueError(
+                f"{record_path}: {Path(new_path) / name} {state} since the run ({len(changed)} file(s) of "
+                "the training frames differ); resume with the run's own dataset, or start a new run"
+            )
     if old_path != new_path:
         log.warning(
             "%s: the run was trained on %s; --data %s has the same transforms.json, continuing",
@@ -813,12 +824,12 @@ def train_run(
     if resume and not (ckpt.exists() or cfg_path.exists()):
         raise FileNotFoundError(f"{ckpt}: nothing to resume (no checkpoint in this run folder)")
     dataset = load_dataset(data)  # cheap (headers only), and nothing created yet if it fails
-    fingerprint = transforms_fingerprint(data)
+    fingerprint, files = transforms_fingerprint(data), files_fingerprint(dataset)
     created = not out.exists()
     check_writable(out, "folder")  # before any long work: read-only, under a file, ...
     with hold_lock(out / RUN_LOCK, f"run folder {out}"):
         try:
-            state = _prepare_run(out, data, config, resume, fingerprint)
+            state = _prepare_run(out, data, config, resume, fingerprint, files)
             trainer = Trainer(config, dataset, out=out, device=device, progress=progress)
         except BaseException:
             if created and {p.name for p in out.iterdir()} <= {RUN_LOCK}:
@@ -832,7 +843,14 @@ def train_run(
         if not resume or not (out / "dataset.json").exists():
             atomic_write_text(
                 out / "dataset.json",
-                json.dumps({"data": str(Path(data).resolve()), "transforms_sha256": fingerprint}, indent=2),
+                json.dumps(
+                    {
+                        "data": str(Path(data).resolve()),
+                        "transforms_sha256": fingerprint,
+                        "files_sha256": files,
+                    },
+                    indent=1,
+                ),
             )
         board = TensorBoardLog(out, start=trainer.iteration) if tensorboard else None
         if board is not None:
@@ -846,7 +864,7 @@ def train_run(
 
 
 def _prepare_run(
-    out: Path, data: Path, config: Config, resume: bool, fingerprint: str
+    out: Path, data: Path, config: Config, resume: bool, fingerprint: str, files: dict[str, str]
 ) -> dict[str, Any] | None:
     """The checks of a run folder under its lock; the checkpoint to continue from (None: from the start)."""
     ckpt = out / "checkpoints" / "last.pt"
@@ -866,7 +884,7 @@ def _prepare_run(
         raise ValueError(
             f"{cfg_path}: the run was made with another config ({diff}); resume with the same options"
         )
-    _check_same_dataset(out, data, fingerprint)
+    _check_same_dataset(out, data, fingerprint, files)
     prev = ckpt.parent / "prev.pt"
     if not ckpt.exists() and not prev.exists():
         # killed before its first checkpoint: nothing to lose, start again from iteration 0
