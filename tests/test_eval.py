@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from PIL import Image
 from scipy.integrate import quad
 from scipy.spatial import cKDTree
 
@@ -35,7 +36,8 @@ from softnerf.eval.metrics import (
     summary_metrics,
     worst_value,
 )
-from softnerf.experiments.demo import SHAPE_VIEWS, report_lines, shape_figures
+from softnerf.eval.plots import SHAPE_VIEWS, shape_figures
+from softnerf.experiments.demo import report_lines
 from softnerf.model import SelfModel
 from softnerf.render.mesh import extract_mesh, extract_mesh_occupancy, sample_grid
 
@@ -532,6 +534,7 @@ class FakeDataset:
     root: Path
     frames: list[FakeFrame] = field(default_factory=list)
     real: set[int] = field(default_factory=set)
+    scene_box: np.ndarray = field(default_factory=lambda: np.array([[-0.1] * 3, [0.1] * 3]))
 
     def configs(self, split: str) -> dict[int, np.ndarray]:
         return {f.config: f.cable_lengths for f in self.frames if f.split == split}
@@ -652,6 +655,8 @@ def test_commands_evaluate_and_mesh(tmp_path, monkeypatch):
     doc = json.loads((run / "eval_test" / "metrics.json").read_text())
     assert set(doc["per_config"]) == {"0", "1", "2"}
     assert FakeSelfModel.loaded[-1] == (run, "cpu")
+    for name, *_ in SHAPE_VIEWS:  # the shape pictures, as the demo has them
+        assert Image.open(run / "eval_test" / name).size[0] > 0
 
     out = tmp_path / "m.ply"
     commands.mesh(run, (0.04, 0.0), out, resolution=48)

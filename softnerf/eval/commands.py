@@ -23,7 +23,14 @@ from PIL import Image
 from softnerf.data import Dataset, load_dataset
 from softnerf.data.dataset import check_target, dataset_lock, fsync_tree, move_into_place, recover_target
 from softnerf.eval.evaluate import evaluate as evaluate_model
-from softnerf.eval.plots import figure_camera, model_image, save_png, scaled_camera, side_by_side
+from softnerf.eval.plots import (
+    figure_camera,
+    model_image,
+    save_png,
+    scaled_camera,
+    shape_figures,
+    side_by_side,
+)
 from softnerf.model import SelfModel
 from softnerf.utils import atomic_write, check_writable, make_temp_dir
 
@@ -50,7 +57,9 @@ def evaluate(
     95th-percentile distances, the completion ratio both ways, the tip error and the errors along the
     body: docs/results/metrics.md) and 2D mask metrics of a trained model on a dataset split. Prints a
     table, one row per configuration sorted by tip error (worst first), then mean, median and worst;
-    writes OUT/metrics.json (per configuration, mean, median, worst) and the predicted meshes.
+    writes OUT/metrics.json (per configuration, mean, median, worst), the predicted meshes and, where
+    the dataset has ground-truth meshes, OUT/shapes_side.png and OUT/shapes_top.png (ground truth |
+    prediction | overlay per configuration, worst tip first).
 
     Args:
         run: the trained model's run folder.
@@ -80,13 +89,15 @@ def evaluate(
         recover_target(target)
         tmp = make_temp_dir(target)
         try:
-            evaluate_model(model, dataset, split=split, resolution=resolution, out=tmp, views=views)
+            metrics = evaluate_model(model, dataset, split=split, resolution=resolution, out=tmp, views=views)
+            figures = shape_figures(dataset, tmp, metrics["per_config"], tmp)
             fsync_tree(tmp)
             move_into_place(tmp, target)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-    print(f"wrote {target / 'metrics.json'} and the predicted meshes under {target / 'meshes'}")
+    pictures = f", the predicted vs true shapes in {', '.join(figures)}" if figures else ""
+    print(f"wrote {target / 'metrics.json'}, the predicted meshes under {target / 'meshes'}{pictures}")
 
 
 # trimesh exporters that write no mesh file of their own: in-memory dicts, ASCII STL (a variant of .stl,

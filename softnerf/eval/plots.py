@@ -18,6 +18,8 @@ from PIL import Image
 
 from softnerf.data.cameras import Camera, camera_rig, rig_radius_for_box
 from softnerf.data.raycast import DEFAULT_SHADING, render_mesh
+from softnerf.eval.evaluate import sorted_configs
+from softnerf.render.mesh import padded_bounds
 from softnerf.utils import atomic_write
 
 OVERLAY_BOTH = (0.80, 0.80, 0.80)
@@ -204,3 +206,51 @@ __all__ = [
     "scaled_camera",
     "side_by_side",
 ]
+
+
+# (file, elevation, azimuth, view) of the shape figures: from the side (bends in Z) and from above (in Y)
+SHAPE_VIEWS = (
+    ("shapes_side.png", 5.0, -90.0, "from the side"),
+    ("shapes_top.png", 80.0, -90.0, "from above"),
+)
+
+
+def _load(path: Path | None) -> trimesh.Trimesh | None:
+    if path is None or not Path(path).is_file():
+        return None
+    mesh = trimesh.load(path, force="mesh", process=False)
+    return mesh if isinstance(mesh, trimesh.Trimesh) and len(mesh.faces) else None
+
+
+def shape_figures(
+    dataset: Any,
+    eval_dir: Path,
+    per_config: dict[str, dict[str, float]],
+    out: Path,
+    width: int = 256,
+    prefix: str = "",
+) -> list[str]:
+    """OUT/shapes_side.png and OUT/shapes_top.png: ground truth | prediction | overlay for each configuration
+    that has a ground-truth mesh (predictions read from EVAL_DIR/meshes/cNNN.ply), worst tip first.
+
+    Returns the names of the files written (none when no configuration has a ground-truth mesh)."""
+    rows = []
+    for c in sorted_configs(per_config):
+        gt = _load(dataset.mesh_path(int(c)))
+        if gt is None:
+            continue
+        pred = _load(Path(eval_dir) / "meshes" / f"c{int(c):03d}.ply")
+        tip = per_config[c].get("tip_error_mm", float("nan"))
+        rows.append((f"c{int(c):03d}, tip error {tip:.1f} mm", gt, pred))
+    if not rows:
+        return []
+    corners = np.concatenate([m.bounds for _, gt, pred in rows for m in (gt, pred) if m is not None])
+    box = np.asarray(dataset.scene_box, dtype=np.float64)
+    corners = np.clip(corners, box[0], box[1])  # a stray prediction does not shrink the robot
+    extent = float(np.max(corners.max(0) - corners.min(0)))
+    names = []
+    for name, elevation, azimuth, view in SHAPE_VIEWS:
+        camera = figure_camera(padded_bounds(corners, 0.05 * extent), width, elevation, azimuth)
+        plot_shapes(rows, camera, Path(out) / f"{prefix}{name}", title=f"predicted vs true shape, {view}")
+        names.append(f"{prefix}{name}")
+    return names

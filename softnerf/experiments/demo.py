@@ -17,64 +17,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import trimesh
-
 from softnerf.config import preset, scale_schedule
 from softnerf.data import load_dataset, simulate_dataset
-from softnerf.eval.evaluate import evaluate, markdown_table, sorted_configs, tip_summary
-from softnerf.eval.plots import figure_camera, plot_shapes
+from softnerf.eval.evaluate import evaluate, markdown_table, tip_summary
+from softnerf.eval.plots import shape_figures
 from softnerf.model import SelfModel
-from softnerf.render.mesh import padded_bounds
 from softnerf.train.trainer import train_run
 from softnerf.utils import atomic_write_text, write_json
-
-# (file, elevation, azimuth, view) of the shape figures: from the side (bends in Z) and from above (in Y)
-SHAPE_VIEWS = (
-    ("shapes_side.png", 5.0, -90.0, "from the side"),
-    ("shapes_top.png", 80.0, -90.0, "from above"),
-)
-
-
-def _load(path: Path | None) -> trimesh.Trimesh | None:
-    if path is None or not Path(path).is_file():
-        return None
-    mesh = trimesh.load(path, force="mesh", process=False)
-    return mesh if isinstance(mesh, trimesh.Trimesh) and len(mesh.faces) else None
-
-
-def shape_figures(
-    dataset: Any,
-    eval_dir: Path,
-    per_config: dict[str, dict[str, float]],
-    out: Path,
-    width: int = 256,
-    prefix: str = "",
-) -> list[str]:
-    """OUT/shapes_side.png and OUT/shapes_top.png: ground truth | prediction | overlay for each configuration
-    that has a ground-truth mesh (predictions read from EVAL_DIR/meshes/cNNN.ply), worst tip first.
-
-    Returns the names of the files written (none when no configuration has a ground-truth mesh)."""
-    rows = []
-    for c in sorted_configs(per_config):
-        gt = _load(dataset.mesh_path(int(c)))
-        if gt is None:
-            continue
-        pred = _load(Path(eval_dir) / "meshes" / f"c{int(c):03d}.ply")
-        tip = per_config[c].get("tip_error_mm", float("nan"))
-        rows.append((f"c{int(c):03d}, tip error {tip:.1f} mm", gt, pred))
-    if not rows:
-        return []
-    corners = np.concatenate([m.bounds for _, gt, pred in rows for m in (gt, pred) if m is not None])
-    box = np.asarray(dataset.scene_box, dtype=np.float64)
-    corners = np.clip(corners, box[0], box[1])  # a stray prediction does not shrink the robot
-    extent = float(np.max(corners.max(0) - corners.min(0)))
-    names = []
-    for name, elevation, azimuth, view in SHAPE_VIEWS:
-        camera = figure_camera(padded_bounds(corners, 0.05 * extent), width, elevation, azimuth)
-        plot_shapes(rows, camera, Path(out) / f"{prefix}{name}", title=f"predicted vs true shape, {view}")
-        names.append(f"{prefix}{name}")
-    return names
 
 
 def report_lines(metrics: dict[str, Any], figures: list[str]) -> list[str]:
