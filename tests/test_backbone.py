@@ -107,24 +107,6 @@ def test_the_chain_composes_its_arcs_and_stretch_moves_the_rest_arclength():
     assert torch.allclose(_in_base_frame(warp, warp(tip, rows)), torch.tensor([[0.05, 0.0, 2.0]]), atol=2e-6)
 
 
-def test_a_trunk_too_long_for_the_cube_is_squeezed_along_its_axis_and_only_along_it():
-    """place(margin=...): a straight trunk of length 1.5 from (0.1, -0.2, 0) along x ends 0.6 past the
-    cube, so its canonical arclength is scaled by 0.9 / 1.5, the offsets across it are not; one that
-    ends within the margin is not squeezed; a base outside the cube gives 0."""
-    warp = _warp(base=(0.1, -0.2, 0.0), axis=(1.0, 0.0, 0.0), length=1.5)
-    assert float(warp.axial_scale) == 1.0  # no margin: never squeezed
-    assert warp.place(np.array([0.1, -0.2, 0.0]), np.array([1.0, 0.0, 0.0]), 1.5, margin=0.01) == 0.6
-    rows = warp.kinematics(torch.zeros(1, 2))
-    x = torch.tensor([[1.3, -0.15, 0.02]])  # arclength 1.2, offset (0.05, 0.02) across
-    canonical = warp(x, rows)
-    assert torch.allclose(canonical, torch.tensor([[0.1 + 0.72, -0.15, 0.02]]), atol=2e-6)
-    assert warp.place(np.array([0.1, -0.2, 0.0]), np.array([1.0, 0.0, 0.0]), 0.905, margin=0.01) == 1.0
-    assert warp.place(np.array([1.2, 0.0, 0.0]), np.array([-1.0, 0.0, 0.0]), 0.5, margin=0.01) == 0.0
-    state = {k: v for k, v in warp.state_dict().items() if k != "axial_scale"}  # saved before the squeeze
-    warp.load_state_dict(state)
-    assert float(warp.axial_scale) == 1.0
-
-
 def test_an_arcs_stretch_is_bounded_and_a_huge_output_keeps_the_chain_finite():
     """The log-stretch is the MLP's output up to FREE_LOG_STRETCH and saturates below log(MAX_STRETCH)
     beyond, continuous with its slope at the joint: a huge output (an unbounded exp overflowed the
@@ -320,6 +302,7 @@ def test_a_fresh_training_places_the_backbone_on_the_simulated_trunk_and_fits_it
 
     import softnerf.train.trainer as trainer_module
 
+    assert "outside the hash grid's cube" not in caplog.text  # the simulated trunk fits its grid
     estimate = trainer_module.backbone_from_hulls
 
     def long_trunk(*args, **kwargs):  # a trunk three times as long as its scene box allows
@@ -335,19 +318,14 @@ def test_a_fresh_training_places_the_backbone_on_the_simulated_trunk_and_fits_it
         r = min(((1 + cell / 2) * np.sign(a[j]) - b[j]) / a[j] for j in range(3) if abs(a[j]) > 1e-9)
         return base, axis, r * float(norm.scale) / 1.1  # the trainer's reach is 1.1 lengths
 
-    assert float(trainer.net.field.backbone.axial_scale) == 1.0
     monkeypatch.setattr(trainer_module, "backbone_from_hulls", just_past)
-    with caplog.at_level(logging.INFO, logger="softnerf"):
-        inside = Trainer(cfg, dataset, out=None, device="cpu", progress=False).net.field.backbone
-    assert "squeezed along its axis" not in caplog.text and float(inside.axial_scale) == 1.0
+    with caplog.at_level(logging.WARNING, logger="softnerf"):
+        Trainer(cfg, dataset, out=None, device="cpu", progress=False)
+    assert "outside the hash grid's cube" not in caplog.text
     monkeypatch.setattr(trainer_module, "backbone_from_hulls", long_trunk)
-    with caplog.at_level(logging.INFO, logger="softnerf"):
-        squeezed = Trainer(cfg, dataset, out=None, device="cpu", progress=False).net.field.backbone
-    assert "squeezed along its axis" in caplog.text and f"{root}: field.backbone" in caplog.text
-    with torch.no_grad():  # the straight canonical trunk's end, squeezed, lies on the cube
-        p0, r0 = squeezed.base_pose()
-        end = p0 + r0[:, 2] * squeezed.rest_lengths().sum() * squeezed.axial_scale
-    assert float(squeezed.axial_scale) < 0.5 and abs(float(end.abs().max()) - 1.0) < 1e-4
+    with caplog.at_level(logging.WARNING, logger="softnerf"):
+        Trainer(cfg, dataset, out=None, device="cpu", progress=False)
+    assert "outside the hash grid's cube" in caplog.text and f"{root}: field.backbone" in caplog.text
 
     def no_hull(*args, **kwargs):
         raise ValueError("no point of the scene box lies inside every mask of any configuration")

@@ -13,14 +13,8 @@ A point x is unbent by its nearest arc. In the arc's start frame, y = R_k^T (x -
 point of the arc's circle lies at s* = atan2(|kappa| y_3, 1 - kappa . y) / |kappa|, clipped to
 [0, l_k]. The offset d = R(s*)^T (y - c(s*)) in the frame there becomes the canonical point
 p_0 + R_0 (d_1, d_2, S_k + (s* + d_3) l0_k / l_k): the same offset from a straight centre line along the
-base frame, at the rest arclength (times `axial_scale`, below). A point far from the body stays far
-from it, and with zero curvature and no stretch the warp is the identity, which is where training
-starts.
-
-The straight canonical trunk must lie inside the hash grid's cube, which clamps its input (past a
-face, every point has that face's features and the tip is blurred). Where the scene box is too tight
-for the body stretched out straight, `place` squeezes the canonical trunk along its axis by the fixed
-factor `axial_scale` < 1 so that it ends inside the cube; the field learns in that frame as in any other.
+base frame, at the rest arclength. A point far from the body stays far from it, and with zero
+curvature and no stretch the warp is the identity, which is where training starts.
 
 Every function of theta is written in theta^2 with series near zero, so the warp and its first and
 second derivatives (the Eikonal term) are finite at a straight trunk.
@@ -140,18 +134,10 @@ class BackboneWarp(nn.Module):
         self.base_offset = nn.Parameter(torch.zeros(3))
         self.base_rotation = nn.Parameter(torch.zeros(3))
         self.log_rest_lengths = nn.Parameter(torch.full((segments,), math.log(2.0 / segments)))
-        self.register_buffer("axial_scale", torch.ones(()))  # canonical arclength per rest arclength
-
-    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        state_dict.setdefault(prefix + "axial_scale", torch.ones(()))  # saved before the squeeze existed
-        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @torch.no_grad()
-    def place(self, base: np.ndarray, axis: np.ndarray, length: float, margin: float | None = None) -> float:
-        """Start the backbone at `base` along `axis` with a rest length `length` (normalised frame). With
-        a `margin`, the straight canonical trunk is squeezed along its axis to end on the cube [-1, 1]^3
-        where it would otherwise end more than `margin` past it (module docstring). Returns
-        `axial_scale` (0: the base lies outside the cube)."""
+    def place(self, base: np.ndarray, axis: np.ndarray, length: float) -> None:
+        """Start the backbone at `base` along `axis` with a rest length `length` (normalised frame)."""
         axis = np.asarray(axis, dtype=np.float64)
         z = axis / np.linalg.norm(axis)
         helper = np.eye(3)[int(np.argmin(np.abs(z)))]
@@ -163,19 +149,6 @@ class BackboneWarp(nn.Module):
         self.base_offset.zero_()
         self.base_rotation.zero_()
         self.log_rest_lengths.fill_(math.log(length / self.segments))
-
-        def room(face: float) -> float:  # the farthest t along the axis with base + t z in [-face, face]^3
-            return min((face * np.sign(z[i]) - base[i]) / z[i] for i in range(3) if abs(z[i]) > 1e-9)
-
-        base = np.asarray(base, dtype=np.float64)
-        if margin is None:
-            scale = 1.0
-        elif np.abs(base).max() > 1.0 + margin:
-            scale = 0.0
-        else:
-            scale = 1.0 if length <= room(1.0 + margin) else max(room(1.0), 0.0) / length
-        self.axial_scale.fill_(scale)
-        return scale
 
     def base_pose(self) -> tuple[torch.Tensor, torch.Tensor]:
         """p_0 (3,) and R_0 (3, 3)."""
@@ -282,7 +255,7 @@ class BackboneWarp(nn.Module):
         length = arc[:, 0, 14]
         rest = self.rest_lengths()
         k = best[:, 0]
-        axial = ((torch.cumsum(rest, 0) - rest)[k] + (s + d[2]) * rest[k] / length) * self.axial_scale
+        axial = (torch.cumsum(rest, 0) - rest)[k] + (s + d[2]) * rest[k] / length
         p0, r0 = self.base_pose()
         local = torch.stack([d[0], d[1], axial], dim=-1)
         return p0 + local @ r0.t()

@@ -293,20 +293,20 @@ class Trainer:
         base_n = base_n.cpu().numpy()
         reach = 1.1 * length  # 10 % more: a bent body reaches less far from its base than its length
         length_n = reach / float(norm.scale)
-        # the grid clamps its input to the cube: less than one cell of the finest level past a face is
-        # within the grid's own interpolation; past that, the straight canonical trunk is squeezed
-        cell = 2.0 / self.cfg.field.hash_grid.max_resolution
-        scale = backbone.place(base_n, axis, length_n, margin=cell)
-        if scale <= 0.0:
-            raise ValueError(f"{dataset_root}: field.backbone: the trunk's base lies outside the scene box")
-        if scale < 1.0:
-            log.info(
-                "%s: field.backbone: the straight canonical trunk (%.3f m from the base along its rest axis) "
-                "would leave the hash grid's cube; squeezed along its axis by %.2f to fit",
-                dataset_root, reach, scale,
-            )  # fmt: skip
+        backbone.place(base_n, axis, length_n)
         if backbone.tendons is not None:
             self._fit_tendons(backbone, *hulls)
+        outside = float(np.abs(base_n + axis * length_n).max()) - 1.0
+        # the grid clamps its input to the cube: past it, every point has its face's features; less than
+        # one cell of the finest level past the face is within the grid's own interpolation
+        cell = 2.0 / self.cfg.field.hash_grid.max_resolution
+        if outside > cell:
+            log.warning(
+                "%s: field.backbone: the straight canonical trunk (%.3f m from the base along its rest axis) "
+                "ends %.1f mm outside the hash grid's cube; its tip will be blurred there. Enlarge "
+                "scene_box in transforms.json along that axis.",
+                dataset_root, reach, 1000.0 * outside * float(norm.scale),
+            )  # fmt: skip
 
     def _fit_tendons(
         self, backbone: Any, ids: np.ndarray, grid: np.ndarray, occupied: np.ndarray, max_points: int = 400
