@@ -99,11 +99,9 @@ class FieldConfig:
     # start from the training masks' visual hull
     backbone: bool = False
     # The warp's map from cables to arcs: a free MLP, or the equilibrium of a rod with pull-only cables
-    # (model.tendon). Measured and not kept: the MLP as a residual over the rod (it memorises again;
-    # docs/results/generalization/README.md)
+    # (model.tendon). Measured and not kept: the MLP as a residual over the rod (it memorises again),
+    # and gravity in the rod (docs/results/generalization/README.md)
     backbone_map: Literal["mlp", "tendons"] = "mlp"
-    # With the tendon map: each arc's weight bends the arcs before it (model.tendon, "Gravity")
-    backbone_gravity: bool = True
     backbone_segments: int = 6
     backbone_width: int = 64
     backbone_depth: int = 3
@@ -111,8 +109,6 @@ class FieldConfig:
     def __post_init__(self) -> None:
         if self.backbone_map not in ("mlp", "tendons"):
             raise ValueError(f"field.backbone_map: expected 'mlp' or 'tendons', got {self.backbone_map!r}")
-        if not self.backbone_gravity and self.backbone_map != "tendons":
-            raise ValueError("field.backbone_gravity: False needs field.backbone_map: 'tendons'")
         if not (self.backbone or self.kinematic_concat):
             raise ValueError(
                 "field.kinematic_concat: False needs field.backbone: True (the field would not see the "
@@ -401,6 +397,7 @@ REMOVED: dict[tuple[str, str], Any] = {
     ("TrainConfig", "config_error_share"): 0.0,
     ("TrainConfig", "config_error_rate"): None,
     ("TrainConfig", "cable_jitter"): 0.0,
+    ("FieldConfig", "backbone_gravity"): False,
 }  # None: a parameter of a removed option, any value loads
 
 
@@ -415,8 +412,8 @@ def _from_dict(cls: type, data: dict[str, Any], source: str) -> Any:
             if off is None or value == off:
                 continue
             raise ValueError(
-                f"{source}: {key} = {value!r}: this option was removed (measured no gain, "
-                f"docs/results/precision/README.md); a run that used it needs the version that made it"
+                f"{source}: {key} = {value!r}: this option was removed (measured no gain, docs/results/); "
+                "a run that used it needs the version that made it"
             )
         if key not in fields:
             raise ValueError(f"{source}: unknown field {key!r} in {cls.__name__}")

@@ -352,6 +352,11 @@ def test_configs_with_removed_options_load_when_off_and_are_refused_when_used():
     with pytest.raises(ValueError, match="old.json: cable_jitter = 0.05: this option was removed"):
         Config.from_dict(data, source="old.json")
     data["train"]["cable_jitter"] = 0.0
+    data["field"]["backbone_gravity"] = True  # a tendon map with gravity (measured, deleted)
+    with pytest.raises(ValueError, match="old.json: backbone_gravity = True: this option was removed"):
+        Config.from_dict(data, source="old.json")
+    data["field"]["backbone_gravity"] = False
+    assert Config.from_dict(data, source="old.json").to_dict() == tiny().to_dict()
     data["train"]["no_such_option"] = 1
     with pytest.raises(ValueError, match="unknown field 'no_such_option'"):
         Config.from_dict(data, source="old.json")

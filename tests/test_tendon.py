@@ -153,33 +153,6 @@ def test_fitting_to_visual_hulls_finds_the_levers_from_any_start():
     assert float(after.max()) < 0.08, after  # 5 % of the length
 
 
-def test_gravity_bends_a_horizontal_cantilever_down_by_its_weights_moment_and_a_vertical_one_not_at_all():
-    """One arc, cables slack: its weight w = m l at the midpoint gives the moment w l / 2 about the base,
-    so the curvature is b w l / 2 (small sag: the fixed point is the linear answer), downwards; hanging
-    straight down there is no moment and no bend."""
-    warp = BackboneWarp(None, 1, TendonMap(2, 1))
-    slack = torch.tensor([[1.0, 1.0]])
-    with torch.no_grad():
-        warp.tendons.taut_at.fill_(-1.0)  # every command is longer than where the cables become taut
-        warp.tendons.sag.fill_(1e-3)
-    for axis, bends in (((1.0, 0.0, 0.0), True), ((0.0, 0.0, -1.0), False)):
-        warp.place(np.zeros(3), np.array(axis), 1.0)
-        with torch.no_grad():
-            assert float(warp.tendons.tensions(slack).abs().max()) == 0.0
-            z = warp.tendons(slack, warp.arc_poses)[0, 0]
-            tip = warp.centerline(slack)[0, -1]
-        length, b = float(warp.rest_lengths()[0].detach()), float(warp.tendons.log_bend.detach().exp()[0])
-        expected = b * 1e-3 * length * length / 2 if bends else 0.0
-        assert abs(float(z[:2].norm()) - expected) <= 0.01 * b * 1e-3 * length * length / 2
-        if bends:
-            assert float(tip[2]) < 0.0  # down
-    weightless = BackboneWarp(None, 1, TendonMap(2, 1, gravity=False))
-    weightless.load_state_dict(warp.state_dict())
-    weightless.place(np.zeros(3), np.array((1.0, 0.0, 0.0)), 1.0)
-    with torch.no_grad():  # the same weight, gravity off: horizontal and straight
-        assert float(weightless.tendons(slack, weightless.arc_poses).abs().max()) == 0.0
-
-
 def test_the_tendon_preset_bends_the_backbone_by_the_rod_alone():
     from softnerf.config import preset
     from softnerf.model.fields import KinematicSDFField
@@ -202,7 +175,7 @@ def test_a_fresh_training_starts_the_rod_on_the_visual_hulls_near_the_true_tips(
     simulate_dataset(root, preset="tiny", seed=3, progress=False)
     dataset = load_dataset(root)
     cfg = tiny()
-    cfg.field.backbone, cfg.field.backbone_map, cfg.field.backbone_gravity = True, "tendons", False
+    cfg.field.backbone, cfg.field.backbone_map = True, "tendons"
     frames = {f.config: f for f in dataset.split("train")}
     cables = torch.as_tensor(np.stack([f.cable_lengths for f in frames.values()]), dtype=torch.float32)
     true_tips = np.stack([np.asarray(dataset.config_info(c)["centerline"])[-1] for c in frames])
@@ -224,3 +197,15 @@ def test_a_fresh_training_starts_the_rod_on_the_visual_hulls_near_the_true_tips(
     unfitted = tip_errors()
     assert np.median(fitted) < 0.1 * length, (fitted, length)
     assert np.median(fitted) < 0.5 * np.median(unfitted), (fitted, unfitted)
+
+
+def test_a_tendon_map_saved_with_gravity_off_loads_without_its_unused_weights():
+    """Models trained while gravity was an option hold a `sag` parameter, all zeros and unused with
+    gravity off: they load, and map the cables as before."""
+    fresh = TendonMap(3, 4)
+    state = {**fresh.state_dict(), "sag": torch.zeros(4)}
+    loaded = TendonMap(3, 4)
+    loaded.load_state_dict(state)
+    x = torch.tensor([[-0.5, 0.2, 0.9]])
+    with torch.no_grad():
+        assert torch.equal(loaded(x), fresh(x))

@@ -163,7 +163,7 @@ class BackboneWarp(nn.Module):
         the whole backbone, so an MLP output of 1 bends a uniform trunk by one radian."""
         B = cables_normalized.shape[0]
         if self.tendons is not None:
-            return self.chain(self.tendons(cables_normalized, self.arc_poses))
+            return self.chain(self.tendons(cables_normalized))
         return self.chain(self.mlp(cables_normalized).view(B, self.segments, 3))
 
     def chain(self, shape: torch.Tensor) -> torch.Tensor:
@@ -181,16 +181,6 @@ class BackboneWarp(nn.Module):
             point = point + (rot @ end[..., None])[..., 0]
             rot = rot @ rotation_matrix(omega)
         return torch.cat(rows, dim=-1)
-
-    def arc_poses(self, shape: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Per-arc shapes (B, S, 3) -> each arc's start point (B, S, 3), frame (B, S, 3, 3), midpoint
-        (B, S, 3) and length (B, S), normalised frame: what the tendon map's gravity needs."""
-        B, S = shape.shape[:2]
-        rows = self.chain(shape).view(B, S, self.ROW)
-        start, rot = rows[..., :3], rows[..., 3:12].reshape(B, S, 3, 3)
-        kappa, length = rows[..., 12:14], rows[..., 14]
-        local, _ = arc_point(kappa, 0.5 * length)
-        return start, rot, start + (rot @ local[..., None])[..., 0], length
 
     def centerline(self, cables_normalized: torch.Tensor, per_arc: int = 8) -> torch.Tensor:
         """(B, C) -> points (B, S * per_arc + 1, 3) along the centre line, base to tip (normalised frame)."""

@@ -95,9 +95,7 @@ class KinematicSDFField(nn.Module):
             if cfg.backbone_map == "mlp":
                 mlp = _mlp(dims, activation=lambda: nn.Softplus(beta=10))
                 _he_init(mlp)
-            tendons = None
-            if cfg.backbone_map == "tendons":
-                tendons = TendonMap(num_cables, segments, gravity=cfg.backbone_gravity)
+            tendons = TendonMap(num_cables, segments) if cfg.backbone_map == "tendons" else None
             self.backbone = BackboneWarp(mlp, segments, tendons)
         xyz_dim = 3 if cfg.include_xyz else 0
         in_dim = xyz_dim + self.hash_grid.output_dim + (cfg.kinematic_features if cfg.kinematic_concat else 0)

@@ -33,12 +33,11 @@ gradient (projected gradient, then its active set corrected until the KKT condit
 is then the solution of the linear system on that active set, with a gradient: exactly the implicit
 gradient of the QP's solution, since the active set is constant near it.
 
-Gravity: each arc's weight, w_k = m_k l_k along -Z (the dataset's world frame has +Z up, docs/data.md),
-bends every arc before it by the moment M_k = sum_{j >= k} w_j (c_j - P_k) x g about its start (c_j the
-arc's midpoint, P_k its start). In arc k's frame, M = (M_1, M_2, M_3) does work on the curvature vector
-as the generalised force f_k = (M_2, -M_1) (the arc turns about (-kappa_v, kappa_u, 0)), so the shape
-is z = z0 + D (f(z) + A lambda) with q = d - A^T (z0 + D f). The moment depends on the shape: a few
-fixed-point steps from the weightless solution, each a QP. m_k (`sag`) starts at zero.
+Gravity is not modelled. Each arc's weight bending the arcs before it (its moment about their starts,
+a few fixed-point steps of shape -> moment -> QP, the weight learned from zero) was measured and not
+kept: on the validation settings of four robots it raised F@2mm on two by 4-5 points and cost a third
+19, 83.3 % on average against 85.7 % without, and it made a training step slower
+(docs/results/generalization/README.md). The unloaded shape z0 holds the relaxed trunk's sag.
 
 A free MLP added to the rod as a residual was measured and not kept: it memorises the training
 settings again (docs/results/generalization/README.md).
@@ -51,12 +50,9 @@ import math
 import torch
 from torch import nn
 
-GRAVITY = (0.0, 0.0, -1.0)  # the world's down, normalised frame (same axes)
-
 CABLE_COMPLIANCE = 1e-2  # tau, relative to the initial Q's diagonal (the levers start at unit size)
 AXIAL_COMPLIANCE = 0.1  # h_k at the start, per b_k = 1: an arc squashes less than it bends
 START_BEND = 0.3  # radians: small, as the levers' directions are still a guess
-GRAVITY_STEPS = 3  # fixed-point steps of shape -> moment -> shape
 PG_ITERS = 60  # projected-gradient steps before the active set is corrected
 KKT_TOL = 1e-7  # relative to |q|: a constraint violated by less counts as met
 
@@ -104,9 +100,8 @@ class TendonMap(nn.Module):
     rod's equilibrium (module docstring). It starts with the cables evenly spread around the centre
     line at unit lever, reaching through every arc, taut from mid-range, and bending the trunk a little."""
 
-    def __init__(self, num_cables: int, segments: int, gravity: bool = True):
+    def __init__(self, num_cables: int, segments: int):
         super().__init__()
-        self.gravity = gravity
         C, S = num_cables, segments
         angles = 2.0 * math.pi * torch.arange(C, dtype=torch.float32) / C
         self.lever = nn.Parameter(torch.stack([torch.cos(angles), torch.sin(angles)], dim=-1))  # u (C, 2)
@@ -117,7 +112,11 @@ class TendonMap(nn.Module):
         self.log_bend = nn.Parameter(torch.zeros(S))  # b
         self.log_axial = nn.Parameter(torch.full((S,), math.log(AXIAL_COMPLIANCE)))  # h
         self.unloaded = nn.Parameter(torch.zeros(S, 3))  # z0
-        self.sag = nn.Parameter(torch.zeros(S))  # m: each arc's weight per length, in compliance units
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # saved while gravity was an option: its weights, unused with gravity off (the config refuses on)
+        state_dict.pop(prefix + "sag", None)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def levers(self) -> torch.Tensor:
         """A^T (C, S * 3): each cable's path shortening per unit of each arc's shape."""
@@ -130,40 +129,17 @@ class TendonMap(nn.Module):
         b, h = self.log_bend.exp(), self.log_axial.exp()
         return torch.stack([b, b, h], dim=-1).reshape(-1)
 
-    def tensions(self, cables_normalized: torch.Tensor, force: torch.Tensor | None = None) -> torch.Tensor:
-        """lambda (B, C) >= 0: each cable's tension at these commands, under a generalised force
-        (B, S * 3) where given."""
+    def tensions(self, cables_normalized: torch.Tensor) -> torch.Tensor:
+        """lambda (B, C) >= 0: each cable's tension at these commands."""
         At, D = self.levers(), self.compliance()
         Q = (At * D) @ At.t()
         Q = Q + CABLE_COMPLIANCE * torch.eye(Q.shape[0], dtype=Q.dtype, device=Q.device)
         d = self.log_gain.exp() * (self.taut_at - cables_normalized)
-        free = self.unloaded.reshape(-1) if force is None else self.unloaded.reshape(-1) + D * force
-        q = d - free @ At.t()
+        q = d - self.unloaded.reshape(-1) @ At.t()
         return solve_active(Q, q, nonnegative_qp(Q, q))
 
-    def gravity_force(self, z: torch.Tensor, poses) -> torch.Tensor:
-        """The generalised force (B, S * 3) of the arcs' weights at shapes z (B, S * 3)."""
-        B, S = z.shape[0], self.sag.shape[0]
-        start, rot, middle, length = poses(z.view(B, S, 3))
-        g = torch.tensor(GRAVITY, dtype=z.dtype, device=z.device)
-        weight = self.sag * length  # (B, S)
-        moments = []
-        for k in range(S):
-            arm = middle[:, k:] - start[:, k : k + 1]  # (B, S - k, 3)
-            m = (weight[:, k:, None] * torch.cross(arm, g.expand_as(arm), dim=-1)).sum(dim=1)
-            local = (rot[:, k].transpose(1, 2) @ m[..., None])[..., 0]
-            moments.append(torch.stack([local[:, 1], -local[:, 0], torch.zeros_like(local[:, 0])], dim=-1))
-        return torch.stack(moments, dim=1).reshape(B, -1)
-
-    def forward(self, cables_normalized: torch.Tensor, poses=None) -> torch.Tensor:
-        """(B, C) -> (B, S, 3). `poses` (the chain's forward kinematics, `BackboneWarp.arc_poses`) turns
-        gravity on (where the map was built with it); without it the arcs are weightless."""
+    def forward(self, cables_normalized: torch.Tensor) -> torch.Tensor:
+        """(B, C) -> (B, S, 3)."""
         At, D, z0 = self.levers(), self.compliance(), self.unloaded.reshape(-1)
-        lam = self.tensions(cables_normalized)
-        z = z0 + (lam @ At) * D
-        if poses is not None and self.gravity:
-            for _ in range(GRAVITY_STEPS):
-                f = self.gravity_force(z, poses)
-                lam = self.tensions(cables_normalized, f)
-                z = z0 + (f + lam @ At) * D
+        z = z0 + (self.tensions(cables_normalized) @ At) * D
         return z.view(cables_normalized.shape[0], -1, 3)
