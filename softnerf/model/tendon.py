@@ -35,8 +35,7 @@ gradient of the QP's solution, since the active set is constant near it.
 
 Gravity is not modelled. Each arc's weight bending the arcs before it (its moment about their starts,
 a few fixed-point steps of shape -> moment -> QP, the weight learned from zero) was measured and not
-kept: on the validation settings of four robots it raised F@2mm on two by 4-5 points and cost a third
-19, 83.3 % on average against 85.7 % without, and it made a training step slower
+kept: on four robots' validation settings it helped two and cost a third more, and it slowed the step
 (docs/results/generalization/README.md). The unloaded shape z0 holds the relaxed trunk's sag.
 
 A free MLP added to the rod as a residual was measured and not kept: it memorises the training
