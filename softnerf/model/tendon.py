@@ -35,7 +35,7 @@ gradient of the QP's solution, since the active set is constant near it.
 
 Gravity is not modelled. Each arc's weight bending the arcs before it (its moment about their starts,
 a few fixed-point steps of shape -> moment -> QP, the weight learned from zero) was measured and not
-kept: on four robots' validation settings it helped two and cost a third more, and it slowed the step
+kept: on four robots' validation settings it helped two and cost a third as much, and it slowed the step
 (docs/results/generalization/README.md). The unloaded shape z0 holds the relaxed trunk's sag.
 
 A free MLP added to the rod as a residual was measured and not kept: it memorises the training
