@@ -12,7 +12,13 @@ import torch
 from softnerf.config import FieldConfig, tiny
 from softnerf.data.cameras import camera_rig
 from softnerf.model import SelfModel
-from softnerf.model.backbone import MAX_STRETCH, BackboneWarp, bounded_log_stretch, estimate_backbone
+from softnerf.model.backbone import (
+    MAX_STRETCH,
+    BackboneWarp,
+    backbone_from_hulls,
+    bounded_log_stretch,
+    carve_hulls,
+)
 from softnerf.model.fields import _mlp
 
 BOX = np.array([[-0.05, -0.2, -0.2], [0.25, 0.2, 0.2]])
@@ -232,8 +238,8 @@ def test_the_visual_hull_finds_a_swinging_tubes_base_axis_and_length():
     directions = [
         np.array([np.cos(a), np.sin(a) * np.cos(t), np.sin(a) * np.sin(t)]) for a, t in zip(angles, tilts)
     ]
-    found_base, axis, length = estimate_backbone(*_tube_masks(cameras, base, directions, 0.2, 0.012), box,
-                                                 resolution=48)  # fmt: skip
+    hulls = carve_hulls(*_tube_masks(cameras, base, directions, 0.2, 0.012), box, resolution=48)
+    found_base, axis, length = backbone_from_hulls(*hulls[1:])
     cell = (box[1] - box[0]).max() / 47
     assert np.linalg.norm(found_base - base) < 3 * cell
     assert axis @ np.array([1.0, 0.0, 0.0]) > math.cos(math.radians(8))
@@ -245,7 +251,7 @@ def test_masks_with_no_common_body_are_a_clear_error():
     cameras = camera_rig(box.mean(axis=0), 0.6, n_views=4, width=32, box=box)
     empty = np.zeros((4, 32, 32), dtype=np.uint8)
     with pytest.raises(ValueError, match="no point of the scene box lies inside every mask"):
-        estimate_backbone(cameras, empty, np.zeros(4, dtype=int), box)
+        backbone_from_hulls(*carve_hulls(cameras, empty, np.zeros(4, dtype=int), box)[1:])
 
 
 def test_a_fresh_training_places_the_backbone_on_the_simulated_trunk_and_fits_it(

@@ -19,8 +19,8 @@ curvature and no stretch the warp is the identity, which is where training start
 Every function of theta is written in theta^2 with series near zero, so the warp and its first and
 second derivatives (the Eikonal term) are finite at a straight trunk.
 
-The base pose and the rest length start from `estimate_backbone`: the visual hull of the training masks,
-whose least-moving part is the clamped base. They are learned from there.
+The base pose and the rest length start from `backbone_from_hulls`: the visual hulls of the training
+masks (`carve_hulls`), whose least-moving part is the clamped base. They are learned from there.
 """
 
 from __future__ import annotations
@@ -293,24 +293,6 @@ def carve_hulls(
             seen_any |= seen
         occupied[k] = inside & seen_any
     return ids, grid, occupied
-
-
-def estimate_backbone(
-    cameras: Sequence[Camera],
-    masks: np.ndarray | torch.Tensor,
-    configs: np.ndarray,
-    scene_box: np.ndarray,
-    **carve: int,
-) -> tuple[np.ndarray, np.ndarray, float]:
-    """Base point, axis and length (world frame, metres) of a clamped trunk, from its training masks:
-    `backbone_from_hulls` on `carve_hulls`.
-
-    Args:
-        cameras: the N images' cameras, masks (N, H, W) (nonzero: robot), configs (N,) configuration
-        ids, scene_box (2, 3); carve: `carve_hulls`' resolution, max_configs, max_views, seed.
-    """
-    _, grid, occupied = carve_hulls(cameras, masks, configs, scene_box, **carve)
-    return backbone_from_hulls(grid, occupied)
 
 
 def backbone_from_hulls(grid: np.ndarray, occupied: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
